@@ -1,0 +1,66 @@
+"""The ``echop`` command line. Each subcommand lives next to the code it runs."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _image_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 640x360, got {text!r}") from None
+    return w, h
+
+
+def _synth(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from .synth.generate import SynthConfig, SynthError, generate
+
+    cfg = SynthConfig(out=args.out, scenes=args.scenes, seed=args.seed, keyframes=args.keyframes,
+                      width=args.image_size[0], height=args.image_size[1],
+                      families=tuple(f.strip() for f in args.families.split(",") if f.strip()),
+                      version=args.version, workers=args.workers, overwrite=args.overwrite)
+    try:
+        bar = tqdm(total=cfg.scenes, unit="scene", desc="echop synth")
+        summary = generate(cfg, progress=lambda s: (bar.update(1), bar.set_postfix_str(f"{s['name']} {s['family']}")))
+        bar.close()
+    except SynthError as e:
+        print(f"echop synth: error: {e}", file=sys.stderr)
+        return 2
+    n_kf = cfg.scenes * cfg.keyframes
+    fams = {f: sum(s["family"] == f for s in summary["scenes"]) for f in cfg.families}
+    print(json.dumps({"dataroot": args.out, "version": cfg.version, "scenes": cfg.scenes, "keyframes": n_kf,
+                      "families": fams, "train": len(summary["split"]["train"]), "val": len(summary["split"]["val"]),
+                      "seconds": summary["seconds"]}, indent=1))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="echop", description="Echo Planning for Autonomous Driving")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("synth", help="generate a synthetic dataset in the nuScenes on-disk format")
+    p.add_argument("--out", required=True, help="dataroot to create")
+    p.add_argument("--scenes", type=int, required=True, help="number of 20 s scenes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--keyframes", type=int, default=40, help="keyframes per scene (2 Hz; 40 = 20 s)")
+    p.add_argument("--image-size", type=_image_size, default=(640, 360), help="WIDTHxHEIGHT, e.g. 640x360 or 1600x900")
+    p.add_argument("--families", default="intersection,roundabout,highway,merge",
+                   help="comma-separated scenario families")
+    p.add_argument("--version", default="v1.0-synth", help="table folder name, v1.0-<name>")
+    p.add_argument("--workers", type=int, default=2, help="worker processes (the output does not depend on it)")
+    p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
+    p.set_defaults(func=_synth)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

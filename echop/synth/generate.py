@@ -1,0 +1,198 @@
+"""``echop synth``: generate a whole nuScenes-format dataset from the synthetic world.
+
+Output (``<out>`` is the dataroot): ``<version>/*.json`` (13 tables), ``samples/CAM_*/*.jpg``,
+``samples/LIDAR_TOP/*.pcd.bin``, ``maps/<hash>.png`` + ``maps/expansion/<location>.json``,
+``can_bus/scene-XXXX_*.json`` and ``echop_synth.json`` (generator settings, per-scene statistics and the
+train/val split). Everything is written into a temporary sibling directory and moved into place only
+when complete, so a failed or interrupted run never leaves a half dataset, and an existing ``<out>``
+is replaced only with ``--overwrite``.
+
+Determinism: each scene's randomness comes from ``(seed, scene index)`` alone, tokens are hashes of
+names, and scenes are assembled in index order, so the same arguments give byte-identical tables and
+images whatever the number of worker processes.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import re
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from .mapexport import layout, map_records, write_maps
+from .scenarios import FAMILIES, LOCATIONS, build_world
+from .simulate import simulate
+from .writer import CHANNELS, SceneJob, SceneRecords, static_tables, write_scene
+
+TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log", "scene",
+          "sample", "sample_data", "sample_annotation", "map")
+CAN_BUS_BLACKLIST = set(range(161, 169)) | set(range(170, 177)) | set(range(309, 315))
+MAX_ATTEMPTS = 8  # re-simulations allowed per scene when the expert crashes
+SCENE_TAIL = 1.2  # [s] simulated after the last keyframe (camera offsets, CAN bus)
+
+
+class SynthError(ValueError):
+    """A bad argument to ``echop synth``; the message says what to change."""
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    out: str
+    scenes: int
+    seed: int = 0
+    keyframes: int = 40  # 20 s at 2 Hz
+    width: int = 640
+    height: int = 360
+    families: tuple[str, ...] = FAMILIES
+    version: str = "v1.0-synth"
+    val_every: int = 5  # every val_every-th scene goes to val
+    workers: int = 2
+    overwrite: bool = False
+
+
+def scene_names(n: int) -> list[str]:
+    """``scene-0001`` ... skipping the numbers the CAN-bus API refuses."""
+    names, i = [], 1
+    while len(names) < n:
+        if i not in CAN_BUS_BLACKLIST:
+            names.append(f"scene-{i:04d}")
+        i += 1
+    return names
+
+
+def validate(cfg: SynthConfig) -> Path:
+    """Check every argument before anything is written; return the resolved output path."""
+    if cfg.scenes < 1:
+        raise SynthError(f"--scenes must be at least 1 (got {cfg.scenes})")
+    if cfg.keyframes < 2:
+        raise SynthError(f"--keyframes must be at least 2 (got {cfg.keyframes})")
+    if cfg.width < 16 or cfg.height < 16:
+        raise SynthError(f"--image-size must be at least 16x16 (got {cfg.width}x{cfg.height})")
+    unknown = [f for f in cfg.families if f not in FAMILIES]
+    if unknown or not cfg.families:
+        raise SynthError(f"unknown scenario family {', '.join(unknown) or '(none given)'}; "
+                         f"choose from {', '.join(FAMILIES)}")
+    if not re.fullmatch(r"v1\.0-[A-Za-z0-9_-]+", cfg.version):
+        raise SynthError(f"--version must look like 'v1.0-<name>' (got {cfg.version!r})")
+    out = Path(cfg.out).resolve()
+    if out.exists() and not out.is_dir():
+        raise SynthError(f"--out {out} exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()) and not cfg.overwrite:
+        raise SynthError(f"--out {out} is not empty; pass --overwrite to replace it, or choose another directory")
+    parent = out.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise SynthError(f"--out {out}: cannot write in {parent}; choose a writable location")
+    return out
+
+
+def family_plan(cfg: SynthConfig) -> list[str]:
+    """The family of every scene: a seeded shuffle of a balanced cycle over the requested families."""
+    rng = np.random.default_rng([cfg.seed, 1])
+    reps = -(-cfg.scenes // len(cfg.families))
+    plan = [f for _ in range(reps) for f in rng.permutation(list(cfg.families))]
+    return plan[: cfg.scenes]
+
+
+def _run_scene(job: SceneJob) -> SceneRecords:
+    import cv2
+
+    cv2.setNumThreads(1)
+    duration = 1.5 + (job.num_keyframes - 1) * 0.5 + SCENE_TAIL
+    rejected = []
+    for attempt in range(MAX_ATTEMPTS):
+        sub_seed = job.seed * 1000 + attempt
+        world = build_world(job.family, sub_seed)
+        log = simulate(world, sub_seed, duration)
+        if not log.ego_crashed:
+            break
+        rejected.append(sub_seed)
+    else:
+        raise RuntimeError(f"{job.name}: the expert crashed in {MAX_ATTEMPTS} attempts ({job.family}); try another --seed")
+    placed, _ = layout()
+    job.tile, job.location = placed[log.variant].tile, placed[log.variant].location
+    records = write_scene(job, log)
+    records.stats["rejected_attempts"] = len(rejected)
+    return records
+
+
+def generate(cfg: SynthConfig, progress=None) -> dict:
+    """Write the dataset described by ``cfg``; returns the summary stored in ``echop_synth.json``."""
+    out = validate(cfg)
+    t_start = time.time()
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    try:
+        for sub in [cfg.version, "maps", "can_bus", *(f"samples/{ch}" for ch in CHANNELS)]:
+            (tmp / sub).mkdir(parents=True, exist_ok=True)
+        write_maps(tmp)
+        families = family_plan(cfg)
+        names = scene_names(cfg.scenes)
+        jobs = [SceneJob(i, names[i], families[i], int(np.random.default_rng([cfg.seed, 2, i]).integers(1 << 30)),
+                         str(tmp), cfg.width, cfg.height, cfg.keyframes) for i in range(cfg.scenes)]
+        tables = {k: list(v) for k, v in static_tables().items()}
+        for k in TABLES:
+            tables.setdefault(k, [])
+        stats = []
+        if cfg.workers > 1 and len(jobs) > 1:
+            with mp.get_context("fork").Pool(min(cfg.workers, len(jobs))) as pool:
+                results = pool.imap(_run_scene, jobs)
+                for rec in results:
+                    _merge(tables, rec, stats, progress)
+        else:
+            for job in jobs:
+                _merge(tables, _run_scene(job), stats, progress)
+        logs_by_loc: dict[str, list[str]] = {}
+        for log in tables["log"]:
+            logs_by_loc.setdefault(log["location"], []).append(log["token"])
+        tables["map"] = map_records(logs_by_loc)
+        for name in TABLES:
+            with open(tmp / cfg.version / f"{name}.json", "w") as f:
+                json.dump(tables[name], f, indent=0, separators=(",", ":"))
+        val = [s["name"] for i, s in enumerate(stats) if _is_val(i, cfg)]
+        summary = {"generator": "echop.synth", "echop_version": __version__, "config": asdict(cfg) | {"out": None},
+                   "version": cfg.version, "locations": dict(LOCATIONS),
+                   "split": {"train": [s["name"] for s in stats if s["name"] not in val], "val": val},
+                   "scenes": stats}
+        with open(tmp / "echop_synth.json", "w") as f:
+            json.dump(summary, f, indent=1)
+        _replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    summary["seconds"] = round(time.time() - t_start, 2)
+    return summary
+
+
+def _is_val(i: int, cfg: SynthConfig) -> bool:
+    if cfg.scenes == 1:
+        return False
+    return i % cfg.val_every == cfg.val_every - 1 or (cfg.scenes < cfg.val_every and i == cfg.scenes - 1)
+
+
+def _merge(tables: dict, rec: SceneRecords, stats: list, progress) -> None:
+    for k, rows in rec.tables.items():
+        tables[k].extend(rows)
+    stats.append(rec.stats)
+    if progress is not None:
+        progress(rec.stats)
+
+
+def _replace(tmp: Path, out: Path) -> None:
+    """Move the finished dataset into place; an old one is removed only after the move succeeded."""
+    old = None
+    if out.exists():
+        old = out.parent / f".{out.name}.old-{os.getpid()}"
+        os.replace(out, old)
+    os.replace(tmp, out)
+    if old is not None:
+        shutil.rmtree(old)
