@@ -59,10 +59,14 @@ class Path:
     def length(self) -> float:
         return float(self.s[-1])
 
-    def project(self, p: np.ndarray) -> tuple[float, float, int]:
-        """Arc length s, signed lateral offset r (> 0 right of travel) and nearest index of a point."""
-        d = np.linalg.norm(self.points - p, axis=1)
-        i = int(np.argmin(d))
+    def project(self, p: np.ndarray, window: tuple[float, float] | None = None) -> tuple[float, float, int]:
+        """Arc length s, signed lateral offset r (> 0 right of travel) and nearest index of a point,
+        optionally searching only arc lengths in ``window`` (a route can pass a place twice)."""
+        lo, hi = (0, len(self.s)) if window is None else (int(max(window[0], 0)), int(max(window[1], 1)) + 1)
+        d = np.linalg.norm(self.points[lo:hi] - p, axis=1)
+        if len(d) == 0:
+            lo, d = 0, np.linalg.norm(self.points - p, axis=1)
+        i = lo + int(np.argmin(d))
         h = self.heading[i]
         delta = p - self.points[i]
         along = delta[0] * np.cos(h) + delta[1] * np.sin(h)
@@ -202,7 +206,7 @@ class Expert:
         s_e, _, _ = path.project(ego.position)
         best, v_best = None, 0.0
         for o in self._others():
-            s_o, r_o, i = path.project(o.position)
+            s_o, r_o, i = path.project(o.position, (s_e - 30.0, s_e + 85.0))
             if s_o <= s_e or s_o > s_e + 80 or abs(r_o) > (ego.WIDTH + o.WIDTH) / 2 + lane_width_margin:
                 continue
             if s_o >= path.length - 0.5 and not _is_static(o):
@@ -223,9 +227,9 @@ class Expert:
         if _is_static(o):
             return True
         s_e, _, i_e = self.path.project(ego.position)
-        s_o, r_o, i = self.path.project(o.position)
+        s_o, r_o, i = self.path.project(o.position, (s_e - 30.0, s_e + 80.0))
         aligned = abs(float(wrap(o.heading - self.path.heading[i]))) < np.radians(30)
-        in_lane = abs(r_o) < (ego.WIDTH + o.WIDTH) / 2 + 0.3 and 0.0 < s_o < self.path.length - 0.5
+        in_lane = abs(r_o) < (ego.WIDTH + o.WIDTH) / 2 + 0.3 and 0.0 < s_o < min(self.path.length - 0.5, s_e + 80.0)
         near_junction = self.path.junction[self.path.index(np.arange(s_e - 10.0, s_e + 20.0, 2.0))].any()
         return aligned and in_lane and (s_o > s_e or not near_junction)
 
@@ -233,7 +237,7 @@ class Expert:
         """Highest candidate acceleration <= a_base whose 4 s rollout avoids all crossing traffic."""
         ego = self.ego
         heading = np.array([np.cos(ego.heading), np.sin(ego.heading)])
-        others = [o for o in self._others(60.0) if not self._is_follower_or_leader(o)
+        others = [o for o in self._others(90.0) if not self._is_follower_or_leader(o)
                   # a (nearly) stopped vehicle behind our front cannot run into us: it waits for us
                   and not (o.speed < 0.5 and np.dot(o.position - ego.position, heading) < 0.0)]
         if not others:
@@ -384,21 +388,43 @@ def idm(v: float, v0: float, gap: float, v_lead: float) -> float:
 def predict(o, times: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     """Constant-speed predictions of another road user: a list of hypotheses (positions [G, 2], headings [G]).
 
-    IDM vehicles follow their planned route; one that is changing lanes is predicted both in its current
-    lane and in its target lane, since highway-env snaps the route prediction to the lane centre."""
+    IDM vehicles follow their planned route (re-implemented here: highway-env's own prediction keeps the
+    lane id of a 2-lane ring on a 1-lane exit and fails); one that is changing lanes is also predicted in
+    its target lane. Every moving vehicle also gets a constant turn-rate hypothesis for the first 2 s,
+    which covers highway-env's loose tracking of tight turns."""
     d = np.array([np.cos(o.heading), np.sin(o.heading)])
-    straight = [(o.position[None, :] + (o.speed * times)[:, None] * d, np.full(len(times), o.heading))]
-    if isinstance(o, ControlledVehicle) and o.lane is not None and o.speed > 0.05:
-        try:
-            pos, hdg = o.predict_trajectory_constant_speed(times)
-        except IndexError:  # highway-env keeps the lane id of a 2-lane ring on a 1-lane exit
-            return straight
-        out = [(np.asarray(pos), np.asarray(hdg))]
-        target = o.target_lane_index
-        if target is not None and target != o.lane_index:
-            net = o.road.network
-            s = net.get_lane(target).local_coordinates(o.position)[0]
-            ph = [net.position_heading_along_route([target], s + o.speed * t, 0.0, target) for t in times]
-            out.append((np.array([p for p, _ in ph]), np.array([h for _, h in ph])))
-        return out
-    return straight
+    if not isinstance(o, ControlledVehicle) or o.lane is None or o.speed < 0.05:
+        return [(o.position[None, :] + (o.speed * times)[:, None] * d, np.full(len(times), o.heading))]
+    out = [_along_route(o, o.lane_index, times)]
+    if o.target_lane_index is not None and o.target_lane_index != o.lane_index:
+        out.append(_along_route(o, o.target_lane_index, times))
+    yaw_rate = getattr(o, "yaw_rate", 0.0)
+    if abs(yaw_rate) > 0.05:
+        tt = np.minimum(times, 2.0)
+        h = o.heading + yaw_rate * tt
+        # integrate the arc, then continue straight after 2 s
+        xs = o.position[0] + np.where(abs(yaw_rate) > 1e-6, o.speed / yaw_rate * (np.sin(h) - np.sin(o.heading)), 0)
+        ys = o.position[1] + np.where(abs(yaw_rate) > 1e-6, -o.speed / yaw_rate * (np.cos(h) - np.cos(o.heading)), 0)
+        rest = (times - tt)[:, None] * o.speed * np.stack([np.cos(h), np.sin(h)], axis=1)
+        out.append((np.stack([xs, ys], axis=1) + rest, h))
+    return out
+
+
+def _along_route(o, lane_index: tuple, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    net = o.road.network
+    lanes = [lane_index]
+    for a, b, i in o.route or []:
+        if (a, b) == lane_index[:2] or a not in net.graph or b not in net.graph[a]:
+            continue
+        n = len(net.graph[a][b])
+        lanes.append((a, b, min(lane_index[2], n - 1) if i is None else min(i, n - 1)))
+    s = net.get_lane(lane_index).local_coordinates(o.position)[0] + o.speed * times
+    pos, hdg = np.zeros((len(times), 2)), np.zeros(len(times))
+    for k, sk in enumerate(s):
+        j = 0
+        while j + 1 < len(lanes) and sk > net.get_lane(lanes[j]).length:
+            sk -= net.get_lane(lanes[j]).length
+            j += 1
+        lane = net.get_lane(lanes[j])
+        pos[k], hdg[k] = lane.position(sk, 0.0), lane.heading_at(sk)
+    return pos, hdg

@@ -19,6 +19,7 @@ import multiprocessing as mp
 import os
 import re
 import shutil
+import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -89,8 +90,14 @@ def validate(cfg: SynthConfig) -> Path:
     parent = out.parent
     while not parent.exists():
         parent = parent.parent
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise SynthError(f"--out {out}: cannot write in {parent}; choose a writable location")
+    if not parent.is_dir():
+        raise SynthError(f"--out {out}: {parent} is a file, not a directory")
+    try:  # the real test (as root, os.access says yes to everything)
+        fd, probe = tempfile.mkstemp(prefix=".echop-probe-", dir=parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise SynthError(f"--out {out}: cannot write in {parent} ({e.strerror}); choose a writable location") from None
     return out
 
 

@@ -136,6 +136,9 @@ def simulate(world: World, seed: int, duration: float) -> SceneLog:
                     tid = ids[id(v)] = len(ids) + 1000000
                 tr = agents[tid] = AgentTrack(tid, v.category, (v.LENGTH, v.WIDTH, v.height), v.paint, step)
             tr.pos.append(v.position.copy()), tr.heading.append(float(v.heading)), tr.speed.append(float(v.speed))
+        for v in road.vehicles:  # observed turn rate, for the expert's constant-turn-rate prediction
+            v.yaw_rate = (v.heading - getattr(v, "_last_heading", v.heading)) / dt
+            v._last_heading = v.heading
         road.act()
         action = expert.act(t)
         ego.act(action)
