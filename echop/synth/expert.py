@@ -101,6 +101,21 @@ def _circles(center: np.ndarray, heading: np.ndarray, length: float, width: floa
     return center[..., None, :] + offsets[:, None] * d, radius
 
 
+class EgoVehicle(Vehicle):
+    """The ego: a plain kinematic ``Vehicle`` (an ``MDPVehicle`` would overwrite its own actions) driven
+    by ``Expert``. highway-env's ``RegulatedRoad`` predicts it along the expert's route at constant speed,
+    instead of deep-copying the whole road for a straight-line guess."""
+
+    path: Path | None = None
+
+    def predict_trajectory_constant_speed(self, times: np.ndarray) -> tuple[list, list]:
+        if self.path is None:
+            return super().predict_trajectory_constant_speed(times)
+        s0, _, _ = self.path.project(self.position)
+        idx = self.path.index(s0 + self.speed * np.asarray(times))
+        return list(self.path.points[idx]), list(self.path.heading[idx])
+
+
 class Expert:
     """Drives ``ego`` along ``lanes`` (highway-env lane indices) at up to ``desired_speed``."""
 
@@ -113,15 +128,28 @@ class Expert:
         self.desired_speed = desired_speed
         self.lane_changes = lane_changes
         self.path = route_path(geometry, self.plan)
-        self.old_path: Path | None = None
+        self.old_path: Path | None = None  # during a lane change: the lane being left, and its plan
+        self.old_plan: list[tuple] = []
         self.lc_start: tuple[float, float, float] | None = None  # (s0, r0, length) of the lateral blend
         self.last_lane_change = -1e9
         self.accel = 0.0
 
+    @property
+    def path(self) -> Path:
+        return self._path
+
+    @path.setter
+    def path(self, path: Path) -> None:
+        self._path = path
+        if isinstance(self.ego, EgoVehicle):
+            self.ego.path = path
+
     # ------------------------------------------------------------------------------------- control
     def act(self, t: float) -> dict[str, float]:
         ego = self.ego
-        if self.lane_changes and t - self.last_lane_change > 5.0:
+        if self.lane_changes and self.lc_start is not None:
+            self._maybe_abort_lane_change()
+        elif self.lane_changes and t - self.last_lane_change > 5.0:
             self._consider_lane_change(t)
         steering = self._steering()
         accel = self._acceleration()
@@ -284,18 +312,19 @@ class Expert:
                 best, best_d = k, d
         return best
 
+    def _maybe_abort_lane_change(self) -> None:
+        """Early in a lane change, go back if someone has moved in beside us in the target lane."""
+        ego = self.ego
+        s0, _, dist = self.lc_start
+        s, _, _ = self.path.project(ego.position)
+        if (s - s0) / dist < 0.4 and self.old_path is not None and not self._lane_change_safe(self.path, strict=False):
+            s0, r0, _ = self.old_path.project(ego.position)
+            self.path, self.old_path = self.old_path, self.path
+            self.plan, self.old_plan = self.old_plan, self.plan
+            self.lc_start = (s0, r0, max(20.0, 1.5 * ego.speed))
+
     def _consider_lane_change(self, t: float) -> None:
         ego = self.ego
-        if self.lc_start is not None:
-            s0, r0, dist = self.lc_start
-            s, _, _ = self.path.project(ego.position)
-            if (s - s0) / dist < 0.4 and self.old_path is not None and not self._lane_change_safe(self.path, strict=False):
-                # Someone moved into the target lane beside us: go back to the old lane.
-                s0, r0, _ = self.old_path.project(ego.position)
-                self.path, self.old_path = self.old_path, self.path
-                self.plan = self.old_plan
-                self.lc_start = (s0, r0, max(20.0, 1.5 * ego.speed))
-            return
         k = self._current_edge()
         key = self.plan[k]
         n_lanes = len(self.network.graph[key[0]][key[1]])

@@ -11,7 +11,6 @@ arcline paths and connectivity), lane_connector (the gap connectors), lane_divid
 from __future__ import annotations
 
 import functools
-import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ from shapely.geometry import MultiPolygon, Polygon
 from .frames import Tile
 from .roadgeom import RoadGeometry, wrap
 from .scenarios import LOCATIONS, junction_edges, variant_networks
+from .writer import token
 
 # The devkit's BitMap hard-codes these semantic-prior file names per location.
 PRIOR_MASKS = {
@@ -35,10 +35,6 @@ PRIOR_MASKS = {
 MASK_RESOLUTION = 0.1  # [m/px], fixed by nuscenes.utils.map_mask.MapMask
 MARGIN = 60.0  # [m] empty border around each tile
 EMPTY_LAYERS = ("road_block", "walkway", "stop_line", "carpark_area", "traffic_light")
-
-
-def token(*parts) -> str:
-    return hashlib.md5("/".join(str(p) for p in parts).encode()).hexdigest()
 
 
 @dataclass

@@ -22,6 +22,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Obstacle
 
+from .expert import EgoVehicle
 from .frames import EGO_LENGTH, EGO_WIDTH
 
 FAMILIES = ("intersection", "roundabout", "highway", "merge")
@@ -90,7 +91,7 @@ def _free(road: Road, position: np.ndarray, radius: float) -> bool:
 
 def _make_ego(road: Road, lane_index: tuple, s: float, speed: float) -> Vehicle:
     lane = road.network.get_lane(lane_index)
-    ego = Vehicle(road, lane.position(s, 0.0), lane.heading_at(s), speed)
+    ego = EgoVehicle(road, lane.position(s, 0.0), lane.heading_at(s), speed)
     ego.LENGTH, ego.WIDTH = EGO_LENGTH, EGO_WIDTH
     ego.category = "ego"
     road.vehicles.insert(0, ego)
