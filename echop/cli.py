@@ -39,6 +39,19 @@ def _synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _prepare(args: argparse.Namespace) -> int:
+    from .data.infos import InfoError
+    from .data.prepare import prepare
+
+    try:
+        prepare(args.dataroot, args.version, args.out, tuple(s for s in args.splits.split(",") if s),
+                args.can_bus, not args.no_map)
+    except InfoError as e:
+        print(f"echop prepare: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="echop", description="Echo Planning for Autonomous Driving")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -54,6 +67,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2, help="worker processes (the output does not depend on it)")
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
     p.set_defaults(func=_synth)
+
+    p = sub.add_parser("prepare", help="build the VAD-style planning infos of a nuScenes dataroot")
+    p.add_argument("--dataroot", required=True)
+    p.add_argument("--version", required=True, help="v1.0-trainval, v1.0-mini, v1.0-synth, ...")
+    p.add_argument("--out", required=True, help="pickle path; '{split}' in it is replaced, else _<split> is added")
+    p.add_argument("--splits", default="train,val")
+    p.add_argument("--can-bus", default=None, help="folder holding can_bus/ (default: dataroot or its parent)")
+    p.add_argument("--no-map", action="store_true", help="skip the map vectors (visualisation only)")
+    p.set_defaults(func=_prepare)
     return parser
 
 

@@ -1,0 +1,301 @@
+"""Torch ``Dataset`` over planning infos: six images per frame, SSR's temporal queue and the future frame.
+
+Per sample (shapes for Q = 2 history + 1 current frames, N = 6 cameras, H x W after resize and pad):
+
+=====================  ======================  =====================================================
+key                    shape                   meaning
+=====================  ======================  =====================================================
+``img``                [Q, N, 3, H, W] float   normalised RGB; index -1 is the current frame
+``lidar2img``          [Q, N, 4, 4]            each frame's LiDAR -> pixel, consistent with resize
+``can_bus``            [Q, 18]                 BEVFormer can_bus with temporal deltas (spec 3.5)
+``prev_exists``        [Q] bool                False where the frame has no earlier frame in the queue
+``future_img``         [N, 3, H, W]            the frame 3 keyframes later (world-model target)
+``future_lidar2img``   [N, 4, 4]
+``future_can_bus``     [18]                    deltas w.r.t. nothing (the future BEV has no prev_bev)
+``future_valid``       [] bool                 False at a scene end: the future is the current frame
+``ego_fut_trajs``      [6, 2]                  per-step offsets, current LiDAR frame (x right, y fwd)
+``ego_fut_masks``      [6]
+``ego_fut_cmd``        [3]                     one-hot [right, left, straight]
+``ego_his_trajs``      [2, 2]
+``ego_lcf_feat``       [9]
+=====================  ======================  =====================================================
+
+Queue (spec section 4.3): history candidates are the 3 previous keyframes; in training one is dropped
+at random (in evaluation the oldest); they are accepted newest to oldest only if from the same scene
+and earlier, otherwise the most recently accepted frame (initially the current one) is repeated. So
+history never crosses a scene start and never contains a future image (SSR's code repeats the
+*future* frame there; we do not).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from PIL import Image, UnidentifiedImageError
+from pyquaternion import Quaternion
+from torch.utils.data import Dataset
+
+from .infos import CAMERAS
+
+IMAGENET_MEAN = (123.675, 116.28, 103.53)  # RGB
+IMAGENET_STD = (58.395, 57.12, 57.375)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Image pipeline and queue settings. ``image_size`` is (width, height) after resizing."""
+
+    image_size: tuple[int, int] = (640, 360)
+    pad_divisor: int = 32
+    history: int = 2
+    history_candidates: int = 3
+    future_offset: int = 3
+    photometric: bool = True  # training only, current frame only
+    grid_mask: bool = True  # training only, current frame only
+    grid_mask_prob: float = 0.7
+    on_corrupt: str = "fail"  # "fail": raise; "skip": drop the sample from its batch and count it
+
+    def __post_init__(self):
+        if self.on_corrupt not in ("fail", "skip"):
+            raise ValueError(f"data.on_corrupt must be 'fail' or 'skip', got {self.on_corrupt!r}")
+
+
+class CorruptSample(RuntimeError):
+    """An image of a sample could not be read; names the sample token and the file."""
+
+    def __init__(self, token: str, path: str, reason: str):
+        super().__init__(f"sample {token}: cannot read {path} ({reason}); re-download or regenerate that file, "
+                         f"or set data.on_corrupt=skip to skip such samples")
+        self.token, self.path = token, path
+
+
+def lidar2img(cam: dict, scale: tuple[float, float]) -> np.ndarray:
+    """[4, 4] LiDAR -> image pixels for one camera info (VAD's construction), after resizing by ``scale``."""
+    R = np.asarray(cam["sensor2lidar_rotation"])
+    t = np.asarray(cam["sensor2lidar_translation"])
+    lidar2cam = np.eye(4)
+    lidar2cam[:3, :3] = R.T
+    lidar2cam[:3, 3] = -R.T @ t
+    K = np.eye(4)
+    K[:3, :3] = cam["cam_intrinsic"]
+    S = np.diag([scale[0], scale[1], 1.0, 1.0])
+    return S @ K @ lidar2cam
+
+
+def _yaw_deg(info: dict) -> float:
+    yaw = Quaternion(info["ego2global_rotation"]).yaw_pitch_roll[0] / np.pi * 180
+    return yaw + 360 if yaw < 0 else yaw
+
+
+def absolute_can_bus(info: dict) -> np.ndarray:
+    """The dataset-time can_bus overwrite (spec 3.5): [0:3] translation, [3:7] rotation, [16] yaw rad,
+    [17] yaw deg. [3:7] is the real quaternion here, not VAD's (w, w, w, w) broadcasting bug."""
+    can = np.array(info["can_bus"], dtype=np.float64)
+    can[:3] = info["ego2global_translation"]
+    can[3:7] = info["ego2global_rotation"]
+    yaw = _yaw_deg(info)
+    can[16], can[17] = yaw / 180 * np.pi, yaw
+    return can
+
+
+class PlanningDataset(Dataset):
+    """Planning samples from a list of infos (see ``infos.load_infos``)."""
+
+    def __init__(self, infos: list[dict], cfg: DataConfig, train: bool, seed: int = 0):
+        self.infos = infos
+        self.cfg = cfg
+        self.train = train
+        self.seed = seed
+        self.epoch = 0
+        self.mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
+        self.std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
+
+    def __len__(self) -> int:
+        return len(self.infos)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Augmentation randomness is a function of (seed, epoch, index): reproducible with any workers."""
+        self.epoch = epoch
+
+    # ---------------------------------------------------------------------------------- queue
+    def queue_indices(self, index: int, rng: np.random.Generator) -> list[int]:
+        """History indices (oldest first) + the current index, never crossing the scene start."""
+        cur = self.infos[index]
+        cands = [i for i in range(index - self.cfg.history_candidates, index)]
+        if self.train:
+            rng.shuffle(cands)
+            cands = sorted(cands[: self.cfg.history])
+        else:
+            cands = cands[-self.cfg.history:]
+        accepted = [index]
+        for i in reversed(cands):
+            last = self.infos[accepted[0]]
+            ok = 0 <= i and self.infos[i]["scene_token"] == cur["scene_token"] and self.infos[i]["frame_idx"] < last["frame_idx"]
+            accepted.insert(0, i if ok else accepted[0])
+        return accepted
+
+    def future_index(self, index: int) -> int | None:
+        j = index + self.cfg.future_offset
+        cur = self.infos[index]
+        if j < len(self.infos) and self.infos[j]["scene_token"] == cur["scene_token"] and self.infos[j]["frame_idx"] > cur["frame_idx"]:
+            return j
+        return None
+
+    # ---------------------------------------------------------------------------------- images
+    def _load_images(self, info: dict, rng: np.random.Generator | None, sample_token: str) -> tuple[torch.Tensor, torch.Tensor]:
+        W, H = self.cfg.image_size
+        pad_h = -(-H // self.cfg.pad_divisor) * self.cfg.pad_divisor
+        pad_w = -(-W // self.cfg.pad_divisor) * self.cfg.pad_divisor
+        imgs, l2i = torch.zeros(len(CAMERAS), 3, pad_h, pad_w), np.zeros((len(CAMERAS), 4, 4))
+        for n, cam in enumerate(CAMERAS):
+            c = info["cams"][cam]
+            path = c["data_path"]
+            try:
+                with Image.open(path) as im:
+                    im = im.convert("RGB")
+                    w0, h0 = im.size
+                    im = im.resize((W, H), Image.BILINEAR)
+            except (OSError, UnidentifiedImageError, SyntaxError) as e:
+                what = "file not found" if isinstance(e, FileNotFoundError) else f"corrupt image: {e}"
+                if info["token"] != sample_token:
+                    what += f"; it belongs to queue frame {info['token']}"
+                raise CorruptSample(sample_token, path, what) from None
+            x = torch.from_numpy(np.asarray(im, dtype=np.float32).copy()).permute(2, 0, 1)  # [3, H, W] RGB 0..255
+            if rng is not None:
+                x = photometric_distortion(x, rng)
+            imgs[n, :, :H, :W] = (x - self.mean) / self.std  # zero padding == the mean colour
+            l2i[n] = lidar2img(c, (W / w0, H / h0))
+        return imgs, torch.from_numpy(l2i).float()
+
+    # ---------------------------------------------------------------------------------- item
+    def __getitem__(self, index: int) -> dict | None:
+        rng = np.random.default_rng([self.seed, self.epoch, index])
+        try:
+            return self._item(index, rng)
+        except CorruptSample as e:
+            if self.cfg.on_corrupt == "fail":
+                raise
+            return {"corrupt": e.token, "corrupt_reason": str(e)}
+
+    def _item(self, index: int, rng: np.random.Generator) -> dict:
+        info = self.infos[index]
+        queue = self.queue_indices(index, rng)
+        imgs, l2is, cans, prev_exists = [], [], [], []
+        prev_can = None
+        for q, i in enumerate(queue):
+            current = q == len(queue) - 1
+            aug = rng if (self.train and self.cfg.photometric and current) else None
+            img, l2i = self._load_images(self.infos[i], aug, info["token"])
+            if current and self.train and self.cfg.grid_mask and rng.uniform() < self.cfg.grid_mask_prob:
+                img = grid_mask(img, rng)
+            can = absolute_can_bus(self.infos[i])
+            delta = can.copy()
+            if prev_can is None:
+                delta[:3], delta[17] = 0.0, 0.0
+            else:
+                delta[:3] -= prev_can[:3]
+                delta[17] -= prev_can[17]
+            prev_exists.append(prev_can is not None)
+            prev_can = can
+            imgs.append(img), l2is.append(l2i), cans.append(delta)
+        j = self.future_index(index)
+        f_img, f_l2i = (imgs[-1], l2is[-1]) if j is None else self._load_images(self.infos[j], None, info["token"])
+        f_can = absolute_can_bus(self.infos[index if j is None else j])
+        f_can[:3], f_can[17] = 0.0, 0.0
+        return {
+            "img": torch.stack(imgs), "lidar2img": torch.stack(l2is),
+            "can_bus": torch.from_numpy(np.stack(cans)).float(), "prev_exists": torch.tensor(prev_exists),
+            "future_img": f_img, "future_lidar2img": f_l2i, "future_can_bus": torch.from_numpy(f_can).float(),
+            "future_valid": torch.tensor(j is not None),
+            "ego_fut_trajs": torch.as_tensor(info["gt_ego_fut_trajs"], dtype=torch.float32),
+            "ego_fut_masks": torch.as_tensor(info["gt_ego_fut_masks"], dtype=torch.float32),
+            "ego_fut_cmd": torch.as_tensor(info["gt_ego_fut_cmd"], dtype=torch.float32),
+            "ego_his_trajs": torch.as_tensor(info["gt_ego_his_trajs"], dtype=torch.float32),
+            "ego_lcf_feat": torch.as_tensor(info["gt_ego_lcf_feat"], dtype=torch.float32),
+            "fut_valid_flag": torch.tensor(bool(info["fut_valid_flag"])),
+            "token": info["token"], "scene_token": info["scene_token"], "queue": queue, "future_index": j,
+        }
+
+
+def collate(batch: list[dict]) -> dict:
+    """Stack tensors; strings and index lists become lists. Corrupt samples (``on_corrupt=skip``) are
+    dropped and reported in ``skipped`` (their tokens)."""
+    skipped = [b["corrupt"] for b in batch if "corrupt" in b]
+    batch = [b for b in batch if "corrupt" not in b]
+    out: dict = {"skipped": skipped}
+    if not batch:
+        return out
+    for k in batch[0]:
+        vals = [b[k] for b in batch]
+        out[k] = torch.stack(vals) if isinstance(vals[0], torch.Tensor) else vals
+    return out
+
+
+# -------------------------------------------------------------------------------------- augmentation
+def photometric_distortion(img: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+    """mmdet3d's PhotoMetricDistortionMultiViewImage on one RGB image [3, H, W] in 0..255 (no clipping):
+    brightness, contrast (before or after the HSV steps), saturation, hue, random channel swap."""
+    if rng.uniform() < 0.5:
+        img = img + float(rng.uniform(-32, 32))
+    contrast_first = rng.uniform() < 0.5
+    if contrast_first and rng.uniform() < 0.5:
+        img = img * float(rng.uniform(0.5, 1.5))
+    do_sat, do_hue = rng.uniform() < 0.5, rng.uniform() < 0.5
+    if do_sat or do_hue:
+        hsv = _rgb_to_hsv(img)
+        if do_sat:
+            hsv[1] = hsv[1] * float(rng.uniform(0.5, 1.5))
+        if do_hue:
+            hsv[0] = (hsv[0] + float(rng.uniform(-18, 18))) % 360
+        img = _hsv_to_rgb(hsv)
+    if not contrast_first and rng.uniform() < 0.5:
+        img = img * float(rng.uniform(0.5, 1.5))
+    if rng.uniform() < 0.5:
+        img = img[torch.from_numpy(rng.permutation(3))]
+    return img
+
+
+def _rgb_to_hsv(img: torch.Tensor) -> torch.Tensor:
+    """RGB (any range) -> H in degrees, S in [0, 1], V in the input range (OpenCV's float convention)."""
+    r, g, b = img
+    v, _ = img.max(0)
+    mn, _ = img.min(0)
+    d = v - mn
+    s = torch.where(v != 0, d / v.clamp(min=1e-6), torch.zeros_like(v))
+    dd = d.clamp(min=1e-6)
+    h = torch.where(v == r, 60 * (g - b) / dd, torch.where(v == g, 120 + 60 * (b - r) / dd, 240 + 60 * (r - g) / dd))
+    h = torch.where(d == 0, torch.zeros_like(h), h) % 360
+    return torch.stack([h, s, v])
+
+
+def _hsv_to_rgb(hsv: torch.Tensor) -> torch.Tensor:
+    h, s, v = hsv
+    c = v * s
+    hp = h / 60
+    x = c * (1 - torch.abs(hp % 2 - 1))
+    z = torch.zeros_like(h)
+    i = hp.floor().long() % 6
+    r = torch.stack([c, x, z, z, x, c])
+    g = torch.stack([x, c, c, x, z, z])
+    b = torch.stack([z, z, x, c, c, x])
+    idx = i.unsqueeze(0)
+    m = v - c
+    return torch.stack([r.gather(0, idx)[0] + m, g.gather(0, idx)[0] + m, b.gather(0, idx)[0] + m])
+
+
+def grid_mask(imgs: torch.Tensor, rng: np.random.Generator, ratio: float = 0.5) -> torch.Tensor:
+    """GridMask as configured in BEVFormer/VAD/SSR (use_h, use_w, rotate 1, ratio 0.5, mode 1): zero a
+    regular grid of squares, with a random period and offset, in every image [N, 3, H, W]."""
+    _, _, H, W = imgs.shape
+    d = int(rng.integers(2, max(3, min(H, W))))
+    ell = max(1, min(int(d * ratio + 0.5), d - 1))
+    st_h, st_w = int(rng.integers(d)), int(rng.integers(d))
+    keep = torch.ones(H, W)
+    ys = (torch.arange(H) - st_h) % d < ell
+    xs = (torch.arange(W) - st_w) % d < ell
+    keep[ys, :] = 0
+    keep[:, xs] = 0
+    keep = 1 - keep  # mode 1: keep the stripes, drop the cells between them
+    return imgs * keep

@@ -1,0 +1,190 @@
+"""Planning infos and the Dataset, checked against independent computations on the synthetic set."""
+
+from __future__ import annotations
+
+import pickle
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from nuscenes.utils.geometry_utils import view_points
+from pyquaternion import Quaternion
+
+from echop.data.dataset import CorruptSample, DataConfig, PlanningDataset, collate
+from echop.data.infos import CAMERAS, InfoError, load_infos
+from echop.data.prepare import prepare
+
+from .conftest import TINY
+
+
+@pytest.fixture(scope="session")
+def infos(tiny_dataset, tmp_path_factory):
+    root, summary = tiny_dataset
+    out = tmp_path_factory.mktemp("infos") / "infos_{split}.pkl"
+    paths = prepare(str(root), summary["version"], str(out), log=lambda *_: None)
+    train, _ = load_infos(paths["train"], str(root))
+    val, _ = load_infos(paths["val"], str(root))
+    return train, val, paths
+
+
+def test_vad_keys_and_splits(infos, tiny_dataset):
+    train, val, paths = infos
+    _, summary = tiny_dataset
+    assert len(train) + len(val) == TINY["scenes"] * TINY["keyframes"]
+    assert {i["scene_name"] for i in val} == set(summary["split"]["val"])
+    info = train[0]
+    for key in ("token", "prev", "next", "scene_token", "timestamp", "frame_idx", "map_location", "can_bus", "cams",
+                "lidar2ego_translation", "ego2global_rotation", "gt_ego_fut_trajs", "gt_ego_fut_masks", "gt_ego_fut_cmd",
+                "gt_ego_his_trajs", "gt_ego_lcf_feat", "fut_valid_flag", "gt_boxes", "gt_names", "gt_agent_fut_trajs",
+                "gt_agent_fut_masks", "gt_agent_fut_yaw", "map_vectors"):
+        assert key in info, key
+    assert set(info["cams"]) == set(CAMERAS) and info["can_bus"].shape == (18,)
+    for cam in info["cams"].values():
+        assert {"data_path", "cam_intrinsic", "sensor2lidar_rotation", "sensor2lidar_translation",
+                "sensor2ego_rotation", "ego2global_translation"} <= set(cam)
+    assert [i["frame_idx"] for i in train[: TINY["keyframes"]]] == list(range(TINY["keyframes"]))
+    assert sum(i["fut_valid_flag"] for i in train[: TINY["keyframes"]]) == TINY["keyframes"] - 6
+
+
+def _lidar_global(nusc, sample):
+    sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+    cs, pose = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"]), nusc.get("ego_pose", sd["ego_pose_token"])
+    return cs, pose, np.array(pose["translation"]) + Quaternion(pose["rotation"]).rotate(cs["translation"])
+
+
+def test_ego_future_matches_an_independent_computation(infos, nusc):
+    train, val, _ = infos
+    for info in train + val:
+        sample = nusc.get("sample", info["token"])
+        cs, pose, _ = _lidar_global(nusc, sample)
+        expected, mask, s = [], [], sample
+        for _ in range(6):
+            if s["next"]:
+                s = nusc.get("sample", s["next"])
+                p = _lidar_global(nusc, s)[2]
+                p = Quaternion(pose["rotation"]).inverse.rotate(p - np.array(pose["translation"]))
+                p = Quaternion(cs["rotation"]).inverse.rotate(p - np.array(cs["translation"]))
+                expected.append(p[:2]), mask.append(1.0)
+            else:
+                expected.append(expected[-1] if expected else np.zeros(2)), mask.append(0.0)
+        np.testing.assert_allclose(np.cumsum(info["gt_ego_fut_trajs"], axis=0), np.array(expected), atol=1e-4)
+        np.testing.assert_array_equal(info["gt_ego_fut_masks"], mask)
+        x = np.array(expected)[-1, 0]
+        assert info["gt_ego_fut_cmd"].argmax() == (0 if x >= 2 else 1 if x <= -2 else 2)
+
+
+def test_lidar2img_agrees_with_the_devkit_and_hits_vehicles(infos, nusc):
+    train, _, _ = infos
+    cfg = DataConfig(image_size=(TINY["width"] // 2, TINY["height"] // 2), photometric=False, grid_mask=False)
+    ds = PlanningDataset(train, cfg, train=False)
+    checked = 0
+    for idx in range(0, len(train), 3):
+        info = train[idx]
+        item = ds[idx]
+        for n, cam in enumerate(CAMERAS):
+            sd_token = info["cams"][cam]["sample_data_token"]
+            _, boxes, K = nusc.get_sample_data(sd_token)
+            by_token = {b.token: b for b in boxes}
+            for j, ann_token in enumerate(nusc.get("sample", info["token"])["anns"]):
+                if ann_token not in by_token or by_token[ann_token].center[2] < 2:
+                    continue
+                c_lidar = np.array([*info["gt_boxes"][j, :3], 1.0])
+                uvw = item["lidar2img"][-1, n].double().numpy() @ c_lidar
+                uv = uvw[:2] / uvw[2]
+                ref = view_points(by_token[ann_token].center[:, None], np.array(K), normalize=True)[:2, 0] * 0.5
+                np.testing.assert_allclose(uv, ref, atol=0.05)
+                checked += 1
+    assert checked > 10
+
+
+def test_history_is_same_scene_and_never_future(infos):
+    train, _, _ = infos
+    for is_train in (True, False):
+        ds = PlanningDataset(train, DataConfig(), train=is_train)
+        rng = np.random.default_rng(0)
+        for idx in range(len(train)):
+            q = ds.queue_indices(idx, rng)
+            assert len(q) == 3 and q[-1] == idx
+            assert all(i <= idx and train[i]["scene_token"] == train[idx]["scene_token"] for i in q)
+            assert q == sorted(q)
+            if train[idx]["frame_idx"] == 0:
+                assert q == [idx, idx, idx]
+            f = ds.future_index(idx)
+            assert f is None or (f == idx + 3 and train[f]["scene_token"] == train[idx]["scene_token"])
+
+
+def test_items_loader_and_determinism(infos):
+    train, _, _ = infos
+    cfg = DataConfig(image_size=(160, 90))
+    ev = PlanningDataset(train, cfg, train=False)
+    a, b = ev[5], ev[5]
+    assert a["img"].shape == (3, 6, 3, 96, 160) and a["lidar2img"].shape == (3, 6, 4, 4)
+    assert a["future_img"].shape == (6, 3, 96, 160) and bool(a["future_valid"])
+    assert torch.equal(a["img"], b["img"])
+    assert (a["img"][..., 90:, :] == 0).all()  # bottom padding (zero == mean colour)
+    tr = PlanningDataset(train, cfg, train=True, seed=1)
+    x, y = tr[5], tr[5]
+    assert torch.equal(x["img"], y["img"])  # augmentation is a function of (seed, epoch, index)
+    tr.set_epoch(1)
+    assert not torch.equal(tr[5]["img"][-1], x["img"][-1])
+    loader = torch.utils.data.DataLoader(ev, batch_size=2, num_workers=2, pin_memory=True, collate_fn=collate)
+    batch = next(iter(loader))
+    assert batch["img"].shape[0] == 2 and batch["skipped"] == [] and len(batch["token"]) == 2
+
+
+def test_corrupt_and_missing_images(infos, tmp_path):
+    train, _, _ = infos
+    bad = [dict(i) for i in train[:6]]
+    cams = dict(bad[1]["cams"])
+    broken = tmp_path / "broken.jpg"
+    broken.write_bytes(open(cams["CAM_FRONT"]["data_path"], "rb").read()[:500])
+    cams["CAM_FRONT"] = dict(cams["CAM_FRONT"], data_path=str(broken))
+    bad[1]["cams"] = cams
+    cams = dict(bad[5]["cams"])
+    cams["CAM_BACK"] = dict(cams["CAM_BACK"], data_path=str(tmp_path / "missing.jpg"))
+    bad[5]["cams"] = cams
+    ds = PlanningDataset(bad, DataConfig(image_size=(160, 90)), train=False)
+    with pytest.raises(CorruptSample, match=f"sample {bad[1]['token']}.*broken.jpg.*corrupt"):
+        ds[1]
+    with pytest.raises(CorruptSample, match=f"sample {bad[5]['token']}.*missing.jpg.*not found"):
+        ds[5]
+    with pytest.raises(CorruptSample, match=f"sample {bad[2]['token']}.*broken.jpg.*queue frame {bad[1]['token']}"):
+        ds[2]  # its history holds the broken frame
+    ds = PlanningDataset(bad, DataConfig(image_size=(160, 90), on_corrupt="skip"), train=False)
+    batch = collate([ds[i] for i in (0, 1, 5)])
+    assert batch["skipped"] == [bad[1]["token"], bad[5]["token"]] and batch["img"].shape[0] == 1
+
+
+def test_bad_dataroots_versions_and_info_files(tiny_dataset, infos, tmp_path):
+    root, summary = tiny_dataset
+    with pytest.raises(InfoError, match="version 'v1.0-trainval' not found.*available: v1.0-synth"):
+        prepare(str(root), "v1.0-trainval", str(tmp_path / "x.pkl"))
+    with pytest.raises(InfoError, match="does not exist"):
+        prepare(str(tmp_path / "nowhere"), "v1.0-synth", str(tmp_path / "x.pkl"))
+    (tmp_path / "empty" / "v1.0-synth").mkdir(parents=True)
+    with pytest.raises(InfoError, match="holds no nuScenes tables"):
+        prepare(str(tmp_path / "empty"), "v1.0-synth", str(tmp_path / "x.pkl"))
+    foreign = tmp_path / "foreign.pkl"
+    foreign.write_bytes(pickle.dumps({"data_list": [], "metainfo": {}}))
+    with pytest.raises(InfoError, match="unknown source"):
+        load_infos(foreign)
+    (tmp_path / "garbage.pkl").write_bytes(b"not a pickle")
+    with pytest.raises(InfoError, match="corrupt"):
+        load_infos(tmp_path / "garbage.pkl")
+    # A cache from another dataroot or code version is refused, and `prepare` rebuilds it.
+    _, _, paths = infos
+    stale = tmp_path / "stale_train.pkl"
+    data = pickle.loads(paths["train"].read_bytes())
+    data["metadata"]["code_version"] = "0.0.0"
+    stale.write_bytes(pickle.dumps(data))
+    with pytest.raises(InfoError, match="built by echop 0.0.0"):
+        load_infos(stale)
+    with pytest.raises(InfoError, match="was built from"):
+        load_infos(paths["train"], str(tmp_path))
+    copy = tmp_path / "copy"
+    shutil.copytree(root, copy)
+    messages = []
+    prepare(str(copy), summary["version"], str(tmp_path / "stale_{split}.pkl"), ("train",), log=messages.append)
+    assert any("rebuilding" in m for m in messages)
+    assert load_infos(stale, str(copy))[1]["dataroot"] == str(copy.resolve())
