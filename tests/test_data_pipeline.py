@@ -11,11 +11,18 @@ import torch
 from nuscenes.utils.geometry_utils import view_points
 from pyquaternion import Quaternion
 
-from echop.data.dataset import CorruptSample, DataConfig, PlanningDataset, collate
-from echop.data.infos import CAMERAS, InfoError, load_infos
+from echop.data.dataset import CorruptSample, DataConfig, PlanningDataset, SkippedSamples, collate
+from echop.data.infos import CAMERAS, InfoError, load_infos, scene_splits
 from echop.data.prepare import prepare
 
 from .conftest import TINY
+from .helpers import contrast_to_surroundings
+
+
+def _cam_to_lidar(cam: dict) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = cam["sensor2lidar_rotation"], cam["sensor2lidar_translation"]
+    return T
 
 
 @pytest.fixture(scope="session")
@@ -78,7 +85,7 @@ def test_lidar2img_agrees_with_the_devkit_and_hits_vehicles(infos, nusc):
     train, _, _ = infos
     cfg = DataConfig(image_size=(TINY["width"] // 2, TINY["height"] // 2), photometric=False, grid_mask=False)
     ds = PlanningDataset(train, cfg, train=False)
-    checked = 0
+    checked, on_vehicle = 0, []
     for idx in range(0, len(train), 3):
         info = train[idx]
         item = ds[idx]
@@ -95,7 +102,19 @@ def test_lidar2img_agrees_with_the_devkit_and_hits_vehicles(infos, nusc):
                 ref = view_points(by_token[ann_token].center[:, None], np.array(K), normalize=True)[:2, 0] * 0.5
                 np.testing.assert_allclose(uv, ref, atol=0.05)
                 checked += 1
+                ann = nusc.get("sample_annotation", ann_token)
+                if ann["visibility_token"] == "4" and by_token[ann_token].center[2] < 25:
+                    # The projected box lands on the rendered vehicle in the Dataset's own (resized) image.
+                    corners_cam = np.concatenate([by_token[ann_token].corners(), np.ones((1, 8))])  # camera frame
+                    corners_lidar = _cam_to_lidar(info["cams"][cam]) @ corners_cam
+                    px = item["lidar2img"][-1, n].double().numpy() @ corners_lidar
+                    px = (px[:2] / px[2:3]).T
+                    rgb = (item["img"][-1, n] * ds.std + ds.mean).permute(1, 2, 0).numpy()[: cfg.image_size[1]]
+                    c = contrast_to_surroundings(rgb, px)
+                    if c is not None:
+                        on_vehicle.append(c)
     assert checked > 10
+    assert on_vehicle and min(on_vehicle) > 12.0, sorted(on_vehicle)[:5]
 
 
 def test_history_is_same_scene_and_never_future(infos):
@@ -154,6 +173,10 @@ def test_corrupt_and_missing_images(infos, tmp_path):
     ds = PlanningDataset(bad, DataConfig(image_size=(160, 90), on_corrupt="skip"), train=False)
     batch = collate([ds[i] for i in (0, 1, 5)])
     assert batch["skipped"] == [bad[1]["token"], bad[5]["token"]] and batch["img"].shape[0] == 1
+    tally = SkippedSamples()
+    tally.update(batch)
+    tally.update(collate([ds[0]]))
+    assert tally.report().startswith("corrupt samples skipped: 2 (") and bad[5]["token"] in tally.report()
 
 
 def test_bad_dataroots_versions_and_info_files(tiny_dataset, infos, tmp_path):
@@ -188,3 +211,13 @@ def test_bad_dataroots_versions_and_info_files(tiny_dataset, infos, tmp_path):
     prepare(str(copy), summary["version"], str(tmp_path / "stale_{split}.pkl"), ("train",), log=messages.append)
     assert any("rebuilding" in m for m in messages)
     assert load_infos(stale, str(copy))[1]["dataroot"] == str(copy.resolve())
+    # Without the generator's split file, the official-split rule applies: a scene outside the train list is val.
+    (copy / "echop_synth.json").unlink()
+    from nuscenes.nuscenes import NuScenes
+
+    from nuscenes.utils.splits import create_splits_scenes
+
+    splits = scene_splits(NuScenes(summary["version"], str(copy), verbose=False), str(copy))
+    official_train = set(create_splits_scenes()["train"])
+    names = [s["name"] for s in summary["scenes"]]
+    assert splits == {"train": [n for n in names if n in official_train], "val": [n for n in names if n not in official_train]}

@@ -10,6 +10,8 @@ from nuscenes.utils.geometry_utils import BoxVisibility, view_points
 
 from echop.synth.writer import CAMERA_CHANNELS
 
+from .helpers import contrast_to_surroundings
+
 
 def _near_unoccluded_boxes(nusc, max_depth=25.0):
     for sample in nusc.sample:
@@ -24,17 +26,10 @@ def _near_unoccluded_boxes(nusc, max_depth=25.0):
 def test_boxes_project_onto_rendered_vehicles(nusc):
     contrasts = []
     for path, box, K in _near_unoccluded_boxes(nusc):
-        img = cv2.imread(path).astype(np.float32)
         corners = view_points(box.corners(), K, normalize=True)[:2].T
-        hull = cv2.convexHull(np.round(corners).astype(np.int32))
-        inside = np.zeros(img.shape[:2], np.uint8)
-        cv2.fillConvexPoly(inside, hull, 1)
-        core = cv2.erode(inside, np.ones((5, 5), np.uint8))
-        ring = cv2.dilate(inside, np.ones((21, 21), np.uint8)) - cv2.dilate(inside, np.ones((7, 7), np.uint8))
-        if core.sum() < 30 or ring.sum() < 30:
-            continue
-        road = np.median(img[ring > 0], axis=0)
-        contrasts.append(float(np.abs(img[core > 0] - road).mean()))
+        c = contrast_to_surroundings(cv2.imread(path), corners)
+        if c is not None:
+            contrasts.append(c)
     assert len(contrasts) >= 5, "the tiny dataset should contain several near, unoccluded vehicles"
     # Every such box covers a rendered vehicle: its pixels differ clearly from the surroundings.
     assert min(contrasts) > 12.0, sorted(contrasts)[:5]

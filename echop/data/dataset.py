@@ -30,7 +30,9 @@ history never crosses a scene start and never contains a future image (SSR's cod
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypedDict
 
+import cv2
 import numpy as np
 import torch
 from PIL import Image, UnidentifiedImageError
@@ -41,6 +43,29 @@ from .infos import CAMERAS
 
 IMAGENET_MEAN = (123.675, 116.28, 103.53)  # RGB
 IMAGENET_STD = (58.395, 57.12, 57.375)
+
+
+class PlanningSample(TypedDict):
+    """One item of ``PlanningDataset`` (shapes in the module docstring; Q = 3, N = 6)."""
+
+    img: torch.Tensor  # [Q, N, 3, H, W]
+    lidar2img: torch.Tensor  # [Q, N, 4, 4]
+    can_bus: torch.Tensor  # [Q, 18]
+    prev_exists: torch.Tensor  # [Q] bool
+    future_img: torch.Tensor  # [N, 3, H, W]
+    future_lidar2img: torch.Tensor  # [N, 4, 4]
+    future_can_bus: torch.Tensor  # [18]
+    future_valid: torch.Tensor  # [] bool
+    ego_fut_trajs: torch.Tensor  # [6, 2]
+    ego_fut_masks: torch.Tensor  # [6]
+    ego_fut_cmd: torch.Tensor  # [3]
+    ego_his_trajs: torch.Tensor  # [2, 2]
+    ego_lcf_feat: torch.Tensor  # [9]
+    fut_valid_flag: torch.Tensor  # [] bool
+    token: str
+    scene_token: str
+    queue: list[int]  # info indices of the queue frames
+    future_index: int | None
 
 
 @dataclass(frozen=True)
@@ -154,9 +179,9 @@ class PlanningDataset(Dataset):
             path = c["data_path"]
             try:
                 with Image.open(path) as im:
-                    im = im.convert("RGB")
                     w0, h0 = im.size
-                    im = im.resize((W, H), Image.BILINEAR)
+                    im.draft("RGB", (W, H))  # JPEG: decode at the smallest DCT scale >= the target size
+                    im = im.convert("RGB").resize((W, H), Image.BILINEAR)
             except (OSError, UnidentifiedImageError, SyntaxError) as e:
                 what = "file not found" if isinstance(e, FileNotFoundError) else f"corrupt image: {e}"
                 if info["token"] != sample_token:
@@ -170,7 +195,7 @@ class PlanningDataset(Dataset):
         return imgs, torch.from_numpy(l2i).float()
 
     # ---------------------------------------------------------------------------------- item
-    def __getitem__(self, index: int) -> dict | None:
+    def __getitem__(self, index: int) -> PlanningSample | dict:
         rng = np.random.default_rng([self.seed, self.epoch, index])
         try:
             return self._item(index, rng)
@@ -179,7 +204,7 @@ class PlanningDataset(Dataset):
                 raise
             return {"corrupt": e.token, "corrupt_reason": str(e)}
 
-    def _item(self, index: int, rng: np.random.Generator) -> dict:
+    def _item(self, index: int, rng: np.random.Generator) -> PlanningSample:
         info = self.infos[index]
         queue = self.queue_indices(index, rng)
         imgs, l2is, cans, prev_exists = [], [], [], []
@@ -204,7 +229,7 @@ class PlanningDataset(Dataset):
         f_img, f_l2i = (imgs[-1], l2is[-1]) if j is None else self._load_images(self.infos[j], None, info["token"])
         f_can = absolute_can_bus(self.infos[index if j is None else j])
         f_can[:3], f_can[17] = 0.0, 0.0
-        return {
+        return PlanningSample(**{
             "img": torch.stack(imgs), "lidar2img": torch.stack(l2is),
             "can_bus": torch.from_numpy(np.stack(cans)).float(), "prev_exists": torch.tensor(prev_exists),
             "future_img": f_img, "future_lidar2img": f_l2i, "future_can_bus": torch.from_numpy(f_can).float(),
@@ -216,7 +241,7 @@ class PlanningDataset(Dataset):
             "ego_lcf_feat": torch.as_tensor(info["gt_ego_lcf_feat"], dtype=torch.float32),
             "fut_valid_flag": torch.tensor(bool(info["fut_valid_flag"])),
             "token": info["token"], "scene_token": info["scene_token"], "queue": queue, "future_index": j,
-        }
+        })
 
 
 def collate(batch: list[dict]) -> dict:
@@ -233,6 +258,22 @@ def collate(batch: list[dict]) -> dict:
     return out
 
 
+class SkippedSamples:
+    """Counts the corrupt samples that ``collate`` dropped (``on_corrupt="skip"``), for the end-of-run report."""
+
+    def __init__(self):
+        self.tokens: list[str] = []
+
+    def update(self, batch: dict) -> None:
+        self.tokens.extend(batch["skipped"])
+
+    def report(self) -> str:
+        if not self.tokens:
+            return "corrupt samples skipped: 0"
+        shown = ", ".join(self.tokens[:10]) + (" ..." if len(self.tokens) > 10 else "")
+        return f"corrupt samples skipped: {len(self.tokens)} ({shown})"
+
+
 # -------------------------------------------------------------------------------------- augmentation
 def photometric_distortion(img: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
     """mmdet3d's PhotoMetricDistortionMultiViewImage on one RGB image [3, H, W] in 0..255 (no clipping):
@@ -244,45 +285,17 @@ def photometric_distortion(img: torch.Tensor, rng: np.random.Generator) -> torch
         img = img * float(rng.uniform(0.5, 1.5))
     do_sat, do_hue = rng.uniform() < 0.5, rng.uniform() < 0.5
     if do_sat or do_hue:
-        hsv = _rgb_to_hsv(img)
+        hsv = cv2.cvtColor(img.permute(1, 2, 0).numpy(), cv2.COLOR_RGB2HSV)  # float: H in degrees, S in 0..1
         if do_sat:
-            hsv[1] = hsv[1] * float(rng.uniform(0.5, 1.5))
+            hsv[..., 1] *= float(rng.uniform(0.5, 1.5))
         if do_hue:
-            hsv[0] = (hsv[0] + float(rng.uniform(-18, 18))) % 360
-        img = _hsv_to_rgb(hsv)
+            hsv[..., 0] = (hsv[..., 0] + float(rng.uniform(-18, 18))) % 360
+        img = torch.from_numpy(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)).permute(2, 0, 1)
     if not contrast_first and rng.uniform() < 0.5:
         img = img * float(rng.uniform(0.5, 1.5))
     if rng.uniform() < 0.5:
         img = img[torch.from_numpy(rng.permutation(3))]
     return img
-
-
-def _rgb_to_hsv(img: torch.Tensor) -> torch.Tensor:
-    """RGB (any range) -> H in degrees, S in [0, 1], V in the input range (OpenCV's float convention)."""
-    r, g, b = img
-    v, _ = img.max(0)
-    mn, _ = img.min(0)
-    d = v - mn
-    s = torch.where(v != 0, d / v.clamp(min=1e-6), torch.zeros_like(v))
-    dd = d.clamp(min=1e-6)
-    h = torch.where(v == r, 60 * (g - b) / dd, torch.where(v == g, 120 + 60 * (b - r) / dd, 240 + 60 * (r - g) / dd))
-    h = torch.where(d == 0, torch.zeros_like(h), h) % 360
-    return torch.stack([h, s, v])
-
-
-def _hsv_to_rgb(hsv: torch.Tensor) -> torch.Tensor:
-    h, s, v = hsv
-    c = v * s
-    hp = h / 60
-    x = c * (1 - torch.abs(hp % 2 - 1))
-    z = torch.zeros_like(h)
-    i = hp.floor().long() % 6
-    r = torch.stack([c, x, z, z, x, c])
-    g = torch.stack([x, c, c, x, z, z])
-    b = torch.stack([z, z, x, c, c, x])
-    idx = i.unsqueeze(0)
-    m = v - c
-    return torch.stack([r.gather(0, idx)[0] + m, g.gather(0, idx)[0] + m, b.gather(0, idx)[0] + m])
 
 
 def grid_mask(imgs: torch.Tensor, rng: np.random.Generator, ratio: float = 0.5) -> torch.Tensor:

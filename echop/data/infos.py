@@ -312,6 +312,22 @@ def build_infos(nusc, scene_names: list[str], can=None, with_map: bool = True, p
     return infos
 
 
+def lidar_sweeps(nusc, lidar_sd: dict, lidar_cs: dict, lidar_pose: dict, max_sweeps: int = 10) -> list[dict]:
+    """Up to 10 earlier LIDAR_TOP sample_data (sweeps and keyframes) along ``prev``, as VAD collects them."""
+    sweeps, sd = [], lidar_sd
+    while len(sweeps) < max_sweeps and sd["prev"]:
+        sd = nusc.get("sample_data", sd["prev"])
+        cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        pose = nusc.get("ego_pose", sd["ego_pose_token"])
+        s2l = sensor_to_lidar(cs, pose, lidar_cs, lidar_pose)
+        sweeps.append({"data_path": os.path.join(nusc.dataroot, sd["filename"]), "type": "lidar",
+                       "sample_data_token": sd["token"], "sensor2ego_translation": cs["translation"],
+                       "sensor2ego_rotation": cs["rotation"], "ego2global_translation": pose["translation"],
+                       "ego2global_rotation": pose["rotation"], "timestamp": sd["timestamp"],
+                       "sensor2lidar_rotation": s2l[:3, :3], "sensor2lidar_translation": s2l[:3, 3]})
+    return sweeps
+
+
 def _info(nusc, can, sample: dict, scene: dict, location: str, frame_idx: int, nusc_map) -> dict:
     lidar_sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
     lidar_cs, lidar_pose = _lidar_pose(nusc, sample)
@@ -341,7 +357,7 @@ def _info(nusc, can, sample: dict, scene: dict, location: str, frame_idx: int, n
         "fut_valid_flag": all(s is not None for s in _walk(nusc, sample, "next", FUTURE_STEPS)),
         "lidar2ego_translation": lidar_cs["translation"], "lidar2ego_rotation": lidar_cs["rotation"],
         "ego2global_translation": lidar_pose["translation"], "ego2global_rotation": lidar_pose["rotation"],
-        "sweeps": [], "cams": cams,
+        "sweeps": lidar_sweeps(nusc, lidar_sd, lidar_cs, lidar_pose), "cams": cams,
         "gt_ego_fut_trajs": fut, "gt_ego_fut_masks": fut_mask, "gt_ego_fut_cmd": cmd, "gt_ego_his_trajs": his,
         "gt_ego_lcf_feat": ego_lcf_feat(nusc, can, sample, scene["name"], location, his, fut, can_vec),
     }
