@@ -2,7 +2,7 @@
 
 Output (``<out>`` is the dataroot): ``<version>/*.json`` (13 tables), ``samples/CAM_*/*.jpg``,
 ``samples/LIDAR_TOP/*.pcd.bin``, ``maps/<hash>.png`` + ``maps/expansion/<location>.json``,
-``can_bus/scene-XXXX_*.json`` and ``echop_synth.json`` (generator settings, per-scene statistics and the
+``can_bus/scene-NNNN_*.json`` and ``echop_synth.json`` (generator settings, per-scene statistics and the
 train/val split). Everything is written into a temporary sibling directory and moved into place only
 when complete, so a failed or interrupted run never leaves a half dataset, and an existing ``<out>``
 is replaced only with ``--overwrite``.
