@@ -30,15 +30,16 @@ def command_distribution(root: Path, version: str) -> dict[str, float]:
     """Share of keyframes per VAD command, recomputed through the devkit from the written ego poses."""
     from nuscenes.nuscenes import NuScenes
 
-    from echop.labels import COMMANDS, ego_future, vad_command
+    from echop.data.infos import lidar_to_global, ego_future
+    from echop.labels import COMMANDS
 
     nusc = NuScenes(version, str(root), verbose=False)
     counts = Counter()
     for sample in nusc.sample:
-        offsets, mask = ego_future(nusc, sample)
+        _, mask, cmd = ego_future(nusc, sample, np.linalg.inv(lidar_to_global(nusc, sample)))
         if mask.sum() == 0:
             continue
-        counts[COMMANDS[vad_command(np.cumsum(offsets, axis=0)[-1])]] += 1
+        counts[COMMANDS[int(cmd.argmax())]] += 1
     total = sum(counts.values())
     return {c: round(counts[c] / total, 4) for c in COMMANDS} | {"keyframes": total}
 

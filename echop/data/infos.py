@@ -20,7 +20,7 @@ import numpy as np
 from pyquaternion import Quaternion
 
 from .. import __version__
-from ..labels import COMMAND_THRESHOLD, FUTURE_STEPS, vad_command
+from ..labels import FUTURE_STEPS, vad_command
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 INFO_FORMAT = 1  # bump when the content of an info changes
@@ -62,7 +62,7 @@ def _lidar_pose(nusc, sample: dict) -> tuple[dict, dict]:
     return nusc.get("calibrated_sensor", sd["calibrated_sensor_token"]), nusc.get("ego_pose", sd["ego_pose_token"])
 
 
-def _lidar_to_global(nusc, sample: dict) -> np.ndarray:
+def lidar_to_global(nusc, sample: dict) -> np.ndarray:
     cs, pose = _lidar_pose(nusc, sample)
     return _T(pose["rotation"], pose["translation"]) @ _T(cs["rotation"], cs["translation"])
 
@@ -85,7 +85,7 @@ def ego_future(nusc, sample: dict, T_global_to_lidar: np.ndarray) -> tuple[np.nd
         if s is None:
             pos.append(pos[-1])
             continue
-        pos.append((T_global_to_lidar @ _lidar_to_global(nusc, s)[:, 3])[:2])
+        pos.append((T_global_to_lidar @ lidar_to_global(nusc, s)[:, 3])[:2])
         mask[k] = 1.0
     pos = np.array(pos)
     cmd = np.zeros(3, np.float32)
@@ -97,9 +97,9 @@ def ego_history(nusc, sample: dict, T_global_to_lidar: np.ndarray) -> np.ndarray
     """``gt_ego_his_trajs`` [2, 2]: offsets between lidar positions at t-2, t-1, t, extrapolated backwards
     at constant velocity where the scene has no earlier sample."""
     past = _walk(nusc, sample, "prev", HIS_STEPS)[::-1]  # t-2, t-1
-    H = [None if s is None else (T_global_to_lidar @ _lidar_to_global(nusc, s)[:, 3])[:2] for s in past] + [np.zeros(2)]
+    H = [None if s is None else (T_global_to_lidar @ lidar_to_global(nusc, s)[:, 3])[:2] for s in past] + [np.zeros(2)]
     nxt = _walk(nusc, sample, "next", 1)[0]
-    step_fwd = (T_global_to_lidar @ _lidar_to_global(nusc, nxt)[:, 3])[:2] if nxt is not None else None
+    step_fwd = (T_global_to_lidar @ lidar_to_global(nusc, nxt)[:, 3])[:2] if nxt is not None else None
     for i in range(HIS_STEPS - 1, -1, -1):
         if H[i] is None:
             d = H[i + 2] - H[i + 1] if i + 2 <= HIS_STEPS and H[i + 2] is not None and H[i + 1] is not None else None
@@ -334,7 +334,7 @@ def _info(nusc, can, sample: dict, scene: dict, location: str, frame_idx: int, n
     lidar_path = os.path.join(nusc.dataroot, lidar_sd["filename"])
     if not os.path.exists(lidar_path):
         raise InfoError(f"missing LIDAR_TOP file {lidar_path} (sample {sample['token']}); the dataroot is incomplete")
-    l2g = _lidar_to_global(nusc, sample)
+    l2g = lidar_to_global(nusc, sample)
     g2l = np.linalg.inv(l2g)
     cams = {}
     for cam in CAMERAS:

@@ -62,7 +62,6 @@ class World:
     ped_crossings: list[np.ndarray] = field(default_factory=list)
     junction_edges: set = field(default_factory=set)  # (from, to) of lanes inside the junction
     maintain: callable = None  # maintain(t): spawn / remove traffic once per simulated second
-    rng: np.random.Generator = None
 
 
 def category_and_size(rng: np.random.Generator) -> tuple[str, tuple[float, float, float]]:
@@ -148,7 +147,7 @@ def intersection(rng: np.random.Generator) -> World:
     ego_s = road.network.get_lane(("o0", "ir0", 0)).local_coordinates(ego.position)[0]
     goal = (100.0 - ego_s) + road.network.get_lane(lanes[1]).length + 25.0
     return World("intersection", "intersection", road, ego, lanes, goal, float(rng.uniform(8.0, 10.0)), False,
-                 crossings, junction_edges("intersection", road.network), maintain, rng)
+                 crossings, junction_edges("intersection", road.network), maintain)
 
 
 ROUNDABOUT_EXITS = {"exr": "right", "nxr": "straight", "wxr": "left", "sxr": "u-turn"}
@@ -191,7 +190,7 @@ def roundabout(rng: np.random.Generator) -> World:
     lengths = [road.network.get_lane(l).length for l in lanes]
     goal = lengths[0] - start_s + sum(lengths[1:-1])  # through the ring and out of the exit
     return World("roundabout", "roundabout", road, ego, lanes, goal, float(rng.uniform(8.0, 10.0)), False,
-                 [], junction_edges("roundabout", road.network), maintain, rng)
+                 [], junction_edges("roundabout", road.network), maintain)
 
 
 def _left_map(v: Vehicle) -> bool:
@@ -228,7 +227,7 @@ def highway(rng: np.random.Generator) -> World:
                             if v is ego or not (_left_map(v) or v.position[0] < ego.position[0] - 150)]
 
     return World("highway", f"highway-{lanes}", road, ego, [("0", "1", ego_lane)], 420.0,
-                 float(rng.uniform(27.0, 31.0)), True, [], set(), maintain, rng)
+                 float(rng.uniform(27.0, 31.0)), True, [], set(), maintain)
 
 
 def merge_road() -> tuple[RoadNetwork, np.ndarray]:
@@ -279,7 +278,7 @@ def merge(rng: np.random.Generator) -> World:
         road.vehicles[:] = [v for v in road.vehicles if v is ego or not _left_map(v)]
 
     goal = 150 - ego.lane.local_coordinates(ego.position)[0] + 80 + 80 + 120.0
-    return World("merge", "merge", road, ego, route, goal, float(rng.uniform(24.0, 29.0)), True, [], set(), maintain, rng)
+    return World("merge", "merge", road, ego, route, goal, float(rng.uniform(24.0, 29.0)), True, [], set(), maintain)
 
 
 BUILDERS = {"intersection": intersection, "roundabout": roundabout, "highway": highway, "merge": merge}
