@@ -1,0 +1,73 @@
+"""Image backbone: a torchvision ResNet whose C5 feeds a one-level FPN (SSR's configuration).
+
+Frozen as in SSR (spec architecture.md section 3): the stem and layer1 get no gradient, and every
+BatchNorm is frozen (no gradient, always evaluation statistics).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torchvision
+from torch import nn
+
+C5_CHANNELS = {18: 512, 34: 512, 50: 2048, 101: 2048}
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    depth: int = 50  # ResNet-18/34/50/101
+    out_channels: int = 256
+    pretrained: str | None = None  # path to a torchvision ImageNet state dict, e.g. resnet50-19c8e357.pth
+
+
+class Backbone(nn.Module):
+    """[B, N, 3, H, W] normalised images -> [B, N, C, H/32, W/32] features."""
+
+    def __init__(self, cfg: BackboneConfig):
+        super().__init__()
+        if cfg.depth not in C5_CHANNELS:
+            raise ValueError(f"backbone.depth must be one of {sorted(C5_CHANNELS)}, got {cfg.depth}")
+        resnet = getattr(torchvision.models, f"resnet{cfg.depth}")(weights=None)
+        if cfg.pretrained:
+            path = Path(cfg.pretrained)
+            if not path.is_file():
+                raise FileNotFoundError(
+                    f"backbone.pretrained={path} does not exist. echop loads ImageNet weights from a local file only: "
+                    f"download torchvision's resnet{cfg.depth} weights (e.g. https://download.pytorch.org/models/"
+                    f"resnet50-19c8e357.pth) on a machine with internet, copy the file here and pass its path, "
+                    f"or set backbone.pretrained=null to train from scratch")
+            state = torch.load(path, map_location="cpu", weights_only=True)
+            missing, unexpected = resnet.load_state_dict(state, strict=False)
+            if [k for k in missing if not k.startswith("fc.")] or unexpected:
+                raise ValueError(f"{path} is not a torchvision resnet{cfg.depth} state dict "
+                                 f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
+        self.stem = nn.Sequential(resnet.conv1, resnet.bn1, resnet.relu, resnet.maxpool)
+        self.layers = nn.Sequential(resnet.layer1, resnet.layer2, resnet.layer3, resnet.layer4)
+        self.lateral = nn.Conv2d(C5_CHANNELS[cfg.depth], cfg.out_channels, 1)
+        self.fpn = nn.Conv2d(cfg.out_channels, cfg.out_channels, 3, padding=1)
+        for conv in (self.lateral, self.fpn):
+            nn.init.xavier_uniform_(conv.weight)
+            nn.init.zeros_(conv.bias)
+        for module in (self.stem, self.layers[0]):
+            for p in module.parameters():
+                p.requires_grad_(False)
+        for m in self.modules():
+            if isinstance(m, nn.BatchNorm2d):
+                for p in m.parameters():
+                    p.requires_grad_(False)
+
+    def train(self, mode: bool = True) -> Backbone:
+        super().train(mode)
+        for m in self.modules():  # frozen BN: always the running statistics
+            if isinstance(m, nn.BatchNorm2d):
+                m.eval()
+        return self
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        B, N = images.shape[:2]
+        x = self.layers(self.stem(images.flatten(0, 1)))  # [B*N, C5, H/32, W/32]
+        x = self.fpn(self.lateral(x))  # [B*N, C, H/32, W/32]
+        return x.view(B, N, *x.shape[1:])
