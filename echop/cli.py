@@ -52,6 +52,20 @@ def _prepare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _info(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from .model.echop import PRESETS, EchoP
+
+    if args.config not in PRESETS:
+        print(f"echop info: error: unknown config {args.config!r}; choose from {', '.join(PRESETS)}", file=sys.stderr)
+        return 2
+    cfg = PRESETS[args.config]()
+    model = EchoP(cfg)
+    print(json.dumps({"config": args.config, **model.parameter_counts(), "model": asdict(cfg)}, indent=1))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="echop", description="Echo Planning for Autonomous Driving")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -76,6 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--can-bus", default=None, help="folder holding can_bus/ (default: dataroot or its parent)")
     p.add_argument("--no-map", action="store_true", help="skip the map vectors (visualisation only)")
     p.set_defaults(func=_prepare)
+
+    p = sub.add_parser("info", help="parameter counts and settings of a model preset")
+    p.add_argument("--config", default="paper", help="preset name: paper or tiny")
+    p.set_defaults(func=_info)
     return parser
 
 

@@ -1,0 +1,184 @@
+"""BEVFormer encoder as SSR configures it (spec architecture.md section 4), ``lidar`` frame.
+
+BEV grid: ``bev_h`` rows along y (forward, from y_min up), ``bev_w`` columns along x (right); token
+index = i * bev_w + j. Each layer (post-norm): temporal self-attention (TSA) over [prev BEV, current
+queries] -> LN -> spatial cross-attention (SCA) into the six camera feature maps -> LN -> FFN -> LN.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from .deformable_attention import ms_deform_attn
+
+
+def _init_offsets(linear: nn.Linear, heads: int, groups: int, points: int) -> None:
+    """Deformable-DETR init: each head samples along its own direction, farther for later points."""
+    nn.init.zeros_(linear.weight)
+    theta = torch.arange(heads, dtype=torch.float32) * (2 * math.pi / heads)
+    grid = torch.stack([theta.cos(), theta.sin()], -1)
+    grid = grid / grid.abs().max(-1, keepdim=True)[0]  # [heads, 2]
+    grid = grid.view(heads, 1, 1, 2).repeat(1, groups, points, 1)
+    grid = grid * torch.arange(1, points + 1, dtype=torch.float32).view(1, 1, points, 1)
+    with torch.no_grad():
+        linear.bias.copy_(grid.flatten())
+
+
+class TemporalSelfAttention(nn.Module):
+    """Deformable self-attention over a 2-frame queue [prev BEV, current queries], averaged over the queue."""
+
+    def __init__(self, dim: int, heads: int, points: int, dropout: float):
+        super().__init__()
+        self.heads, self.points = heads, points
+        self.offsets = nn.Linear(2 * dim, 2 * heads * points * 2)  # queue(2) x heads x points x (x, y)
+        self.weights = nn.Linear(2 * dim, 2 * heads * points)
+        self.value_proj = nn.Linear(dim, dim)
+        self.output_proj = nn.Linear(dim, dim)
+        self.dropout = nn.Dropout(dropout)
+        _init_offsets(self.offsets, heads, 2, points)
+        nn.init.zeros_(self.weights.weight), nn.init.zeros_(self.weights.bias)
+        for lin in (self.value_proj, self.output_proj):
+            nn.init.xavier_uniform_(lin.weight), nn.init.zeros_(lin.bias)
+
+    def forward(self, query: torch.Tensor, pos: torch.Tensor, prev_bev: torch.Tensor | None, ref: torch.Tensor,
+                shift: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
+        """query, pos, prev_bev: [B, HW, C]; ref: [HW, 2] cell centres in [0, 1]; shift: [B, 2] (x, y) of
+        the previous BEV's reference points due to ego motion. Returns [B, HW, C]."""
+        B, HW, C = query.shape
+        prev = query if prev_bev is None else prev_bev
+        q = torch.cat([prev, query + pos], -1)  # [B, HW, 2C]
+        M, P = self.heads, self.points
+        off = self.offsets(q).view(B, HW, 2, M, 1, P, 2)
+        w = self.weights(q).view(B, HW, 2, M, 1, P).softmax(-1)
+        value = self.value_proj(torch.stack([prev, query], 1).flatten(0, 1)).view(2 * B, HW, M, C // M)
+        H, W = shape
+        refs = torch.stack([ref.expand(B, HW, 2) + (shift[:, None] if prev_bev is not None else 0), ref.expand(B, HW, 2)], 1)
+        loc = refs[:, :, :, None, None, None, :] + off.transpose(1, 2) / query.new_tensor([W, H])  # [B, 2, HW, M, 1, P, 2]
+        out = ms_deform_attn(value, [shape], loc.flatten(0, 1), w.transpose(1, 2).flatten(0, 1))  # [2B, HW, C]
+        out = out.view(B, 2, HW, C).mean(1)
+        return query + self.dropout(self.output_proj(out))
+
+
+class SpatialCrossAttention(nn.Module):
+    """Pillar queries attend into every camera that sees them (BEVFormer's MSDeformAttn3D)."""
+
+    def __init__(self, dim: int, heads: int, points: int, num_z: int, dropout: float, select_visible: bool = True):
+        super().__init__()
+        if points % num_z:
+            raise ValueError(f"SCA points ({points}) must be a multiple of the pillar heights ({num_z})")
+        self.heads, self.points, self.num_z, self.select_visible = heads, points, num_z, select_visible
+        self.offsets = nn.Linear(dim, heads * points * 2)
+        self.weights = nn.Linear(dim, heads * points)
+        self.value_proj = nn.Linear(dim, dim)
+        self.output_proj = nn.Linear(dim, dim)
+        self.dropout = nn.Dropout(dropout)
+        _init_offsets(self.offsets, heads, 1, points)
+        nn.init.zeros_(self.weights.weight), nn.init.zeros_(self.weights.bias)
+        for lin in (self.value_proj, self.output_proj):
+            nn.init.xavier_uniform_(lin.weight), nn.init.zeros_(lin.bias)
+
+    def forward(self, query: torch.Tensor, feats: torch.Tensor, ref_cam: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
+        """query [B, HW, C]; feats [B, N, C, Hf, Wf]; ref_cam [B, N, HW, Z, 2] normalised image points;
+        visible [B, N, HW]. Returns [B, HW, C]."""
+        B, HW, C = query.shape
+        N, Hf, Wf = feats.shape[1], feats.shape[3], feats.shape[4]
+        M, P, Z = self.heads, self.points, self.num_z
+        value = self.value_proj(feats.flatten(3).transpose(2, 3)).view(B * N, Hf * Wf, M, C // M)
+        if self.select_visible:  # gather only the queries each camera sees (BEVFormer's rebatching)
+            counts = visible.sum(-1)  # [B, N]
+            L = max(int(counts.max()), 1)
+            order = torch.argsort(visible.to(torch.int8), dim=-1, descending=True, stable=True)[..., :L]  # [B, N, L]
+            valid = torch.arange(L, device=query.device) < counts[..., None]  # [B, N, L]
+        else:
+            order = torch.arange(HW, device=query.device).expand(B, N, HW)
+            valid = visible
+            L = HW
+        q = torch.gather(query[:, None].expand(B, N, HW, C), 2, order[..., None].expand(B, N, L, C))  # [B, N, L, C]
+        r = torch.gather(ref_cam, 2, order[..., None, None].expand(B, N, L, Z, 2))  # [B, N, L, Z, 2]
+        off = self.offsets(q).view(B, N, L, M, 1, P // Z, Z, 2) / query.new_tensor([Wf, Hf])
+        loc = (r[:, :, :, None, None, None] + off).view(B * N, L, M, 1, P, 2)
+        w = self.weights(q).view(B, N, L, M, 1, P).softmax(-1).view(B * N, L, M, 1, P)
+        out = ms_deform_attn(value, [(Hf, Wf)], loc, w).view(B, N, L, C) * valid[..., None]
+        slots = query.new_zeros(B, N, HW, C).scatter_add(2, order[..., None].expand(B, N, L, C), out).sum(1)
+        seen = visible.sum(1).clamp(min=1)[..., None]  # cameras that see each cell
+        return query + self.dropout(self.output_proj(slots / seen))
+
+
+class EncoderLayer(nn.Module):
+    def __init__(self, dim: int, heads: int, ffn: int, tsa_points: int, sca_points: int, num_z: int, dropout: float,
+                 select_visible: bool):
+        super().__init__()
+        self.tsa = TemporalSelfAttention(dim, heads, tsa_points, dropout)
+        self.sca = SpatialCrossAttention(dim, heads, sca_points, num_z, dropout, select_visible)
+        self.ffn = nn.Sequential(nn.Linear(dim, ffn), nn.ReLU(), nn.Dropout(dropout), nn.Linear(ffn, dim), nn.Dropout(dropout))
+        self.norms = nn.ModuleList(nn.LayerNorm(dim) for _ in range(3))
+
+    def forward(self, query, pos, prev_bev, ref_2d, shift, shape, feats, ref_cam, visible):
+        query = self.norms[0](self.tsa(query, pos, prev_bev, ref_2d, shift, shape))
+        query = self.norms[1](self.sca(query, feats, ref_cam, visible))
+        return self.norms[2](query + self.ffn(query))
+
+
+class BEVEncoder(nn.Module):
+    """Six camera feature maps (+ previous BEV, can_bus) -> dense BEV [B, bev_h * bev_w, C]."""
+
+    def __init__(self, dim: int, bev_h: int, bev_w: int, pc_range: tuple, layers: int, heads: int, ffn: int,
+                 tsa_points: int, sca_points: int, num_z: int, num_cams: int, dropout: float = 0.1,
+                 select_visible: bool = True):
+        super().__init__()
+        self.dim, self.bev_h, self.bev_w, self.pc_range, self.num_z = dim, bev_h, bev_w, pc_range, num_z
+        self.bev_embedding = nn.Parameter(torch.randn(bev_h * bev_w, dim))
+        self.row_embed = nn.Parameter(torch.rand(bev_h, dim // 2))
+        self.col_embed = nn.Parameter(torch.rand(bev_w, dim // 2))
+        self.cams_embeds = nn.Parameter(torch.randn(num_cams, dim))
+        self.level_embed = nn.Parameter(torch.randn(dim))
+        self.can_bus_mlp = nn.Sequential(nn.Linear(18, dim // 2), nn.ReLU(), nn.Linear(dim // 2, dim), nn.ReLU(), nn.LayerNorm(dim))
+        self.layers = nn.ModuleList(EncoderLayer(dim, heads, ffn, tsa_points, sca_points, num_z, dropout, select_visible)
+                                    for _ in range(layers))
+        i, j = torch.meshgrid(torch.arange(bev_h), torch.arange(bev_w), indexing="ij")
+        self.register_buffer("ref_2d", torch.stack([(j.flatten() + 0.5) / bev_w, (i.flatten() + 0.5) / bev_h], -1), persistent=False)
+
+    def positional(self) -> torch.Tensor:
+        """[HW, C]: concat(col_embed[j], row_embed[i]) for cell (i, j)."""
+        return torch.cat([self.col_embed[None].expand(self.bev_h, -1, -1), self.row_embed[:, None].expand(-1, self.bev_w, -1)],
+                         -1).flatten(0, 1)
+
+    def pillars_in_cameras(self, lidar2img: torch.Tensor, image_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Project the pillar points of every cell: normalised image points [B, N, HW, Z, 2] and visibility [B, N, HW]."""
+        x0, y0, z0, x1, y1, z1 = self.pc_range
+        zs = z0 + (torch.arange(self.num_z, device=lidar2img.device) + 0.5) / self.num_z * (z1 - z0)
+        xy = self.ref_2d * self.ref_2d.new_tensor([x1 - x0, y1 - y0]) + self.ref_2d.new_tensor([x0, y0])  # [HW, 2] lidar
+        pts = torch.cat([xy[:, None].expand(-1, self.num_z, 2), zs[None, :, None].expand(xy.shape[0], -1, 1),
+                         torch.ones(xy.shape[0], self.num_z, 1, device=xy.device)], -1)  # [HW, Z, 4]
+        cam = torch.einsum("bnij,hzj->bnhzi", lidar2img, pts)  # [B, N, HW, Z, 4]
+        depth = cam[..., 2:3]
+        uv = cam[..., :2] / depth.clamp(min=1e-5)
+        uv = uv / uv.new_tensor([image_hw[1], image_hw[0]])
+        ok = (depth[..., 0] > 1e-5) & (uv > 0).all(-1) & (uv < 1).all(-1)
+        return uv, ok.any(-1)
+
+    def forward(self, feats: torch.Tensor, lidar2img: torch.Tensor, can_bus: torch.Tensor, image_hw: tuple[int, int],
+                prev_bev: torch.Tensor | None = None) -> torch.Tensor:
+        """feats [B, N, C, Hf, Wf]; lidar2img [B, N, 4, 4]; can_bus [B, 18] (with temporal deltas);
+        image_hw: padded input size. Returns the BEV [B, HW, C]."""
+        B = feats.shape[0]
+        feats = feats + (self.cams_embeds[None, :, :, None, None] + self.level_embed[None, None, :, None, None])
+        query = self.bev_embedding[None].expand(B, -1, -1) + self.can_bus_mlp(can_bus)[:, None]
+        pos = self.positional()[None].expand(B, -1, -1)
+        ref_cam, visible = self.pillars_in_cameras(lidar2img, image_hw)
+        shift = self.ego_shift(can_bus)
+        for layer in self.layers:
+            query = layer(query, pos, prev_bev, self.ref_2d, shift, (self.bev_h, self.bev_w), feats, ref_cam, visible)
+        return query
+
+    def ego_shift(self, can_bus: torch.Tensor) -> torch.Tensor:
+        """[B, 2] shift (x, y), in normalised BEV units, of the previous BEV's reference points (spec 4.2)."""
+        x0, y0, _, x1, y1, _ = self.pc_range
+        dx, dy = can_bus[:, 0], can_bus[:, 1]
+        d = torch.hypot(dx, dy)
+        theta = torch.deg2rad(torch.rad2deg(can_bus[:, 16]) - torch.rad2deg(torch.atan2(dy, dx)))
+        grid_y, grid_x = (y1 - y0) / self.bev_h, (x1 - x0) / self.bev_w
+        return torch.stack([d * torch.sin(theta) / grid_x / self.bev_w, d * torch.cos(theta) / grid_y / self.bev_h], -1)

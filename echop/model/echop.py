@@ -1,0 +1,190 @@
+"""EchoP: SSR's planner plus the Current -> Future -> Current cycle (paper Fig. 2).
+
+Shapes: B batch, N = 6 cameras, HW = bev_h * bev_w BEV cells, C channels, N_s scene tokens,
+N_c = 3 commands (0 right, 1 left, 2 straight), N_t = 6 steps. Trajectories are per-step offsets in the
+current LiDAR frame (x right, y forward).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from ..data.infos import PC_RANGE
+from .backbone import Backbone, BackboneConfig
+from .bev_encoder import BEVEncoder
+from .planner import WaypointDecoder, WaypointQueries, select_command, trajectory_loss
+from .scene_tokens import SceneEncoder
+from .world_model import WorldModel
+
+REVERSED_COMMAND = (1, 0, 2)  # right <-> left, straight kept (the echo pass)
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    traj: float = 1.0
+    futbev: float = 0.5
+    curbev: float = 0.1
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Model hyper-parameters; ``paper()`` and ``tiny()`` are the presets."""
+
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    image_size: tuple[int, int] = (640, 360)  # (W, H) before padding to a multiple of 32
+    dim: int = 256
+    heads: int = 8
+    ffn: int = 512
+    bev_h: int = 100
+    bev_w: int = 100
+    pc_range: tuple[float, ...] = PC_RANGE
+    encoder_layers: int = 3
+    tsa_points: int = 4
+    sca_points: int = 8  # = pillar_heights x 2
+    pillar_heights: int = 4
+    select_visible: bool = True  # SCA computes only the queries each camera sees
+    num_tokens: int = 16
+    latent_layers: int = 3
+    world_model_layers: int = 2
+    steps: int = 6
+    num_commands: int = 3
+    num_cams: int = 6
+    dropout: float = 0.1
+    cfc: bool = True  # the echo pass (EchoP); False = the SSR baseline
+    echo_new_waypoint_queries: bool = True  # paper: "a new set of waypoint queries"; decoder shared
+    echo_shared_world_model: bool = True  # the echo pass reuses MLN + self-attention + TokenFuser
+    tokenlearner_faithful_view: bool = False  # SSR's raw-view quirk (for checkpoint parity)
+    loss: LossWeights = field(default_factory=LossWeights)
+
+    @property
+    def padded_hw(self) -> tuple[int, int]:
+        W, H = self.image_size
+        return -(-H // 32) * 32, -(-W // 32) * 32
+
+
+def paper() -> ModelConfig:
+    """The published setting: ResNet-50, 640x360 (padded to 640x384), 100x100 BEV, 256 channels, 16 tokens."""
+    return ModelConfig()
+
+
+def tiny() -> ModelConfig:
+    """A CPU-sized model for tests and the demo."""
+    return ModelConfig(backbone=BackboneConfig(depth=18, out_channels=32), image_size=(160, 90), dim=32, heads=4, ffn=64,
+                       bev_h=16, bev_w=16, encoder_layers=1, tsa_points=2, sca_points=4, pillar_heights=2,
+                       num_tokens=8, latent_layers=1, world_model_layers=1, dropout=0.0)
+
+
+PRESETS = {"paper": paper, "tiny": tiny}
+
+
+class EchoP(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        if cfg.backbone.out_channels != cfg.dim:
+            raise ValueError(f"backbone.out_channels ({cfg.backbone.out_channels}) must equal dim ({cfg.dim})")
+        self.cfg = cfg
+        # Inference path.
+        self.backbone = Backbone(cfg.backbone)
+        self.encoder = BEVEncoder(cfg.dim, cfg.bev_h, cfg.bev_w, cfg.pc_range, cfg.encoder_layers, cfg.heads, cfg.ffn,
+                                  cfg.tsa_points, cfg.sca_points, cfg.pillar_heights, cfg.num_cams, cfg.dropout,
+                                  cfg.select_visible)
+        self.scene = SceneEncoder(cfg.dim, cfg.heads, cfg.ffn, cfg.num_tokens, cfg.latent_layers, cfg.num_commands,
+                                  cfg.tokenlearner_faithful_view)
+        self.waypoints = WaypointQueries(cfg.dim, cfg.num_commands, cfg.steps)
+        self.decoder = WaypointDecoder(cfg.dim, cfg.heads, cfg.ffn, cfg.num_commands, cfg.steps)
+        # Training only: the world model (SSR) and, for EchoP, the echo pass's own parts.
+        self.world = WorldModel(cfg.dim, cfg.heads, cfg.ffn, cfg.num_tokens, cfg.steps, cfg.world_model_layers)
+        self.echo_waypoints = WaypointQueries(cfg.dim, cfg.num_commands, cfg.steps) if cfg.echo_new_waypoint_queries else None
+        self.echo_world = None if cfg.echo_shared_world_model else WorldModel(
+            cfg.dim, cfg.heads, cfg.ffn, cfg.num_tokens, cfg.steps, cfg.world_model_layers)
+        self.register_buffer("reverse", torch.tensor(REVERSED_COMMAND), persistent=False)
+
+    TRAINING_ONLY = ("world", "echo_waypoints", "echo_world")
+
+    # ------------------------------------------------------------------------------------------ stages
+    def bev(self, img: torch.Tensor, lidar2img: torch.Tensor, can_bus: torch.Tensor,
+            prev_bev: torch.Tensor | None) -> torch.Tensor:
+        """img [B, N, 3, H, W], lidar2img [B, N, 4, 4], can_bus [B, 18] -> BEV [B, HW, C]."""
+        return self.encoder(self.backbone(img), lidar2img, can_bus, img.shape[-2:], prev_bev)
+
+    def plan(self, bev: torch.Tensor, cmd: torch.Tensor, queries: WaypointQueries) -> tuple[torch.Tensor, ...]:
+        """BEV + command -> all trajectories [B, N_c, N_t, 2] and the scene tokens S, S_pos [B, N_s, C]."""
+        s, s_pos = self.scene(bev, self.encoder.positional()[None], cmd)
+        return self.decoder(queries, s, s_pos), s, s_pos
+
+    @torch.no_grad()
+    def history_bev(self, img: torch.Tensor, lidar2img: torch.Tensor, can_bus: torch.Tensor) -> torch.Tensor | None:
+        """BEV of the history frames [B, Q-1, ...], frame by frame, in eval mode and without gradient."""
+        if img.shape[1] == 0:
+            return None
+        was_training = self.training
+        self.eval()
+        prev = None
+        for q in range(img.shape[1]):
+            prev = self.bev(img[:, q], lidar2img[:, q], can_bus[:, q], prev)
+        self.train(was_training)
+        return prev
+
+    @torch.no_grad()
+    def future_bev_target(self, img, lidar2img, can_bus) -> torch.Tensor:
+        """B_{t+1}: the future frame's BEV from the same encoder, eval mode, no previous BEV, detached."""
+        was_training = self.training
+        self.eval()
+        out = self.bev(img, lidar2img, can_bus, None)
+        self.train(was_training)
+        return out
+
+    # ------------------------------------------------------------------------------------------ forward
+    def forward(self, batch: dict) -> dict:
+        """Fig. 2. Returns ``traj`` [B, N_t, 2] (commanded mode) and ``trajs`` [B, N_c, N_t, 2]; in training
+        also ``losses``, a dict of named terms and their weighted ``total``."""
+        cmd = batch["ego_fut_cmd"].argmax(-1)  # [B]
+        prev_bev = self.history_bev(batch["img"][:, :-1], batch["lidar2img"][:, :-1], batch["can_bus"][:, :-1])
+        bev = self.bev(batch["img"][:, -1], batch["lidar2img"][:, -1], batch["can_bus"][:, -1], prev_bev)  # B_t
+        trajs, s, _ = self.plan(bev, cmd, self.waypoints)
+        traj = select_command(trajs, cmd)
+        out = {"trajs": trajs, "traj": traj, "bev": bev}
+        if not self.training:
+            return out  # inference is the plain forward pass
+
+        # Current -> Future: the world model predicts B_{t+1} from the planned trajectory.
+        fut_pred = self.world(s, traj, original=bev)
+        fut_target = self.future_bev_target(batch["future_img"], batch["future_lidar2img"], batch["future_can_bus"])
+        w = self.cfg.loss
+        losses = {"traj": trajectory_loss(trajs, batch["ego_fut_trajs"], cmd, batch["ego_fut_masks"]),
+                  "futbev": _masked_mse(fut_pred, fut_target, batch["future_valid"])}
+
+        # Future -> Current (the echo pass, EchoP only): reversed command, shared modules.
+        if self.cfg.cfc:
+            rev = self.reverse[cmd]
+            echo_trajs, echo_s, _ = self.plan(fut_pred, rev, self.echo_waypoints or self.waypoints)
+            world = self.echo_world or self.world
+            cur_pred = world(echo_s, select_command(echo_trajs, rev), original=fut_pred)
+            losses["curbev"] = F.mse_loss(cur_pred, bev.detach())
+        losses["total"] = (w.traj * losses["traj"] + w.futbev * losses["futbev"]
+                           + w.curbev * losses.get("curbev", torch.zeros((), device=bev.device)))
+        out["losses"] = losses
+        return out
+
+    def parameter_counts(self) -> dict[str, int]:
+        training_only = sum(p.numel() for name in self.TRAINING_ONLY if getattr(self, name) is not None
+                            for p in getattr(self, name).parameters())
+        total = sum(p.numel() for p in self.parameters())
+        return {"params_inference": total - training_only, "params_training_only": training_only, "params_total": total}
+
+
+def _masked_mse(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """MSE over the samples whose future frame exists (mean over B_valid * HW * C); 0 when none does."""
+    if not bool(valid.any()):
+        return pred.sum() * 0.0
+    return F.mse_loss(pred[valid], target[valid])
+
+
+def build(preset: str, **overrides) -> EchoP:
+    if preset not in PRESETS:
+        raise ValueError(f"unknown model preset {preset!r}; choose from {', '.join(PRESETS)}")
+    return EchoP(replace(PRESETS[preset](), **overrides))

@@ -1,0 +1,120 @@
+"""The EchoP model: shapes, overfitting, the echo pass's gradients, inference equivalence, determinism."""
+
+from __future__ import annotations
+
+import torch
+
+from echop.model.echop import REVERSED_COMMAND, EchoP, build, paper, tiny
+
+
+def make_batch(cfg, B=2, Q=3, seed=0):
+    """A synthetic batch with a forward-looking pinhole camera rig (lidar y forward -> camera z)."""
+    g = torch.Generator().manual_seed(seed)
+    H, W = cfg.padded_hw
+    to_cam = torch.tensor([[1.0, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]])
+    K = torch.tensor([[W / 2, 0, W / 2, 0], [0, W / 2, H / 2, 0], [0, 0, 1.0, 0], [0, 0, 0, 1]])
+    l2i = K @ to_cam
+    return {"img": torch.randn(B, Q, 6, 3, H, W, generator=g), "lidar2img": l2i.repeat(B, Q, 6, 1, 1),
+            "can_bus": torch.zeros(B, Q, 18), "future_img": torch.randn(B, 6, 3, H, W, generator=g),
+            "future_lidar2img": l2i.repeat(B, 6, 1, 1), "future_can_bus": torch.zeros(B, 18),
+            "future_valid": torch.ones(B, dtype=torch.bool), "ego_fut_cmd": torch.eye(3)[torch.arange(B) % 3],
+            "ego_fut_trajs": torch.randn(B, 6, 2, generator=g), "ego_fut_masks": torch.ones(B, 6)}
+
+
+def test_tiny_shapes_losses_and_batch_size():
+    torch.manual_seed(0)
+    model = build("tiny").train()
+    out = model(make_batch(model.cfg, B=3))
+    assert out["trajs"].shape == (3, 3, 6, 2) and out["traj"].shape == (3, 6, 2)
+    assert out["bev"].shape == (3, 16 * 16, 32)
+    assert set(out["losses"]) == {"traj", "futbev", "curbev", "total"}
+    w = model.cfg.loss
+    expect = w.traj * out["losses"]["traj"] + w.futbev * out["losses"]["futbev"] + w.curbev * out["losses"]["curbev"]
+    torch.testing.assert_close(out["losses"]["total"], expect)
+    model.eval()
+    assert "losses" not in model(make_batch(model.cfg, B=3))
+
+
+def test_paper_preset_forward_on_cpu():
+    torch.manual_seed(0)
+    model = EchoP(paper()).eval()
+    counts = model.parameter_counts()
+    assert 30e6 < counts["params_inference"] < 34e6  # the paper's ~32 M at inference
+    with torch.no_grad():
+        out = model(make_batch(model.cfg, B=1, Q=1))
+    assert out["traj"].shape == (1, 6, 2) and out["bev"].shape == (1, 100 * 100, 256)
+    assert model.cfg.padded_hw == (384, 640)
+
+
+def test_overfits_one_batch():
+    torch.manual_seed(0)
+    model = build("tiny", cfc=False).train()
+    batch = make_batch(model.cfg, B=2, Q=1)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=2e-3)
+    first = None
+    for _ in range(60):
+        loss = model(batch)["losses"]
+        opt.zero_grad()
+        (loss["traj"]).backward()
+        opt.step()
+        first = first if first is not None else float(loss["traj"])
+    assert float(loss["traj"]) < 0.05 * first and float(loss["traj"]) < 0.02
+
+
+def test_echo_loss_reaches_the_shared_modules():
+    torch.manual_seed(0)
+    model = build("tiny").train()
+    # MLN starts as an identity (zero gamma/beta weights), so the trajectory's influence, and with it the
+    # gradient into the decoder, appears after the first update; emulate a trained MLN.
+    torch.nn.init.normal_(model.world.mln.gamma.weight, std=1e-2)
+    losses = model(make_batch(model.cfg))["losses"]
+    shared = {"scene": model.scene, "decoder": model.decoder, "world": model.world, "echo_waypoints": model.echo_waypoints,
+              "encoder": model.encoder}
+    grads = torch.autograd.grad(losses["curbev"], [p for m in shared.values() for p in m.parameters()], allow_unused=True)
+    i = 0
+    for name, m in shared.items():
+        n = len(list(m.parameters()))
+        assert any(g is not None and g.abs().sum() > 0 for g in grads[i : i + n]), name
+        i += n
+    # The trajectory loss alone never reaches the world model.
+    g = torch.autograd.grad(losses["traj"], list(model.world.parameters()), allow_unused=True)
+    assert all(x is None for x in g)
+
+
+def test_inference_identical_with_and_without_cfc():
+    torch.manual_seed(0)
+    echop = build("tiny", cfc=True).eval()
+    ssr = build("tiny", cfc=False).eval()
+    ssr.load_state_dict(echop.state_dict())
+    batch = make_batch(echop.cfg)
+    with torch.no_grad():
+        a, b = echop(batch), ssr(batch)
+    assert torch.equal(a["trajs"], b["trajs"]) and torch.equal(a["bev"], b["bev"])
+
+
+def test_reversed_command():
+    assert REVERSED_COMMAND == (1, 0, 2)  # right <-> left, straight kept
+    model = build("tiny")
+    assert model.reverse[torch.tensor([0, 1, 2])].tolist() == [1, 0, 2]
+
+
+def test_determinism_with_a_fixed_seed():
+    runs = []
+    for _ in range(2):
+        torch.manual_seed(7)
+        model = build("tiny").train()
+        runs.append({k: float(v) for k, v in model(make_batch(model.cfg, seed=3))["losses"].items()})
+    assert runs[0] == runs[1]
+    assert tiny().cfc and not build("tiny", cfc=False).cfg.cfc
+
+
+def test_info_command(capsys):
+    import json
+
+    from echop import cli
+
+    assert cli.main(["info", "--config", "tiny"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["params_training_only"] > 0 and info["params_inference"] > info["params_training_only"]
+    assert info["model"]["cfc"] is True
+    assert cli.main(["info", "--config", "huge"]) == 2 and "unknown config" in capsys.readouterr().err
