@@ -30,9 +30,9 @@ def _init_offsets(linear: nn.Linear, heads: int, groups: int, points: int) -> No
 class TemporalSelfAttention(nn.Module):
     """Deformable self-attention over a 2-frame queue [prev BEV, current queries], averaged over the queue."""
 
-    def __init__(self, dim: int, heads: int, points: int, dropout: float):
+    def __init__(self, dim: int, heads: int, points: int, dropout: float, shift_both: bool = True):
         super().__init__()
-        self.heads, self.points = heads, points
+        self.heads, self.points, self.shift_both = heads, points, shift_both
         self.offsets = nn.Linear(2 * dim, 2 * heads * points * 2)  # queue(2) x heads x points x (x, y)
         self.weights = nn.Linear(2 * dim, 2 * heads * points)
         self.value_proj = nn.Linear(dim, dim)
@@ -55,7 +55,10 @@ class TemporalSelfAttention(nn.Module):
         w = self.weights(q).view(B, HW, 2, M, 1, P).softmax(-1)
         value = self.value_proj(torch.stack([prev, query], 1).flatten(0, 1)).view(2 * B, HW, M, C // M)
         H, W = shape
-        refs = torch.stack([ref.expand(B, HW, 2) + (shift[:, None] if prev_bev is not None else 0), ref.expand(B, HW, 2)], 1)
+        if self.shift_both:  # BEVFormer/SSR as released: both halves, even without a previous BEV (spec 12)
+            refs = (ref + shift[:, None])[:, None].expand(B, 2, HW, 2)
+        else:  # only the previous BEV moved with the ego
+            refs = torch.stack([ref.expand(B, HW, 2) + (shift[:, None] if prev_bev is not None else 0), ref.expand(B, HW, 2)], 1)
         loc = refs[:, :, :, None, None, None, :] + off.transpose(1, 2) / query.new_tensor([W, H])  # [B, 2, HW, M, 1, P, 2]
         out = ms_deform_attn(value, [shape], loc.flatten(0, 1), w.transpose(1, 2).flatten(0, 1))  # [2B, HW, C]
         out = out.view(B, 2, HW, C).mean(1)
@@ -109,9 +112,9 @@ class SpatialCrossAttention(nn.Module):
 
 class EncoderLayer(nn.Module):
     def __init__(self, dim: int, heads: int, ffn: int, tsa_points: int, sca_points: int, num_z: int, dropout: float,
-                 select_visible: bool):
+                 select_visible: bool, shift_both: bool):
         super().__init__()
-        self.tsa = TemporalSelfAttention(dim, heads, tsa_points, dropout)
+        self.tsa = TemporalSelfAttention(dim, heads, tsa_points, dropout, shift_both)
         self.sca = SpatialCrossAttention(dim, heads, sca_points, num_z, dropout, select_visible)
         self.ffn = nn.Sequential(nn.Linear(dim, ffn), nn.ReLU(), nn.Dropout(dropout), nn.Linear(ffn, dim), nn.Dropout(dropout))
         self.norms = nn.ModuleList(nn.LayerNorm(dim) for _ in range(3))
@@ -127,7 +130,7 @@ class BEVEncoder(nn.Module):
 
     def __init__(self, dim: int, bev_h: int, bev_w: int, pc_range: tuple, layers: int, heads: int, ffn: int,
                  tsa_points: int, sca_points: int, num_z: int, num_cams: int, dropout: float = 0.1,
-                 select_visible: bool = True):
+                 select_visible: bool = True, shift_both: bool = True):
         super().__init__()
         self.dim, self.bev_h, self.bev_w, self.pc_range, self.num_z = dim, bev_h, bev_w, pc_range, num_z
         self.bev_embedding = nn.Parameter(torch.randn(bev_h * bev_w, dim))
@@ -136,8 +139,8 @@ class BEVEncoder(nn.Module):
         self.cams_embeds = nn.Parameter(torch.randn(num_cams, dim))
         self.level_embed = nn.Parameter(torch.randn(dim))
         self.can_bus_mlp = nn.Sequential(nn.Linear(18, dim // 2), nn.ReLU(), nn.Linear(dim // 2, dim), nn.ReLU(), nn.LayerNorm(dim))
-        self.layers = nn.ModuleList(EncoderLayer(dim, heads, ffn, tsa_points, sca_points, num_z, dropout, select_visible)
-                                    for _ in range(layers))
+        self.layers = nn.ModuleList(EncoderLayer(dim, heads, ffn, tsa_points, sca_points, num_z, dropout, select_visible,
+                                                 shift_both) for _ in range(layers))
         i, j = torch.meshgrid(torch.arange(bev_h), torch.arange(bev_w), indexing="ij")
         self.register_buffer("ref_2d", torch.stack([(j.flatten() + 0.5) / bev_w, (i.flatten() + 0.5) / bev_h], -1), persistent=False)
 

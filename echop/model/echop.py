@@ -47,6 +47,7 @@ class ModelConfig:
     sca_points: int = 8  # = pillar_heights x 2
     pillar_heights: int = 4
     select_visible: bool = True  # SCA computes only the queries each camera sees
+    tsa_shift_both: bool = True  # BEVFormer's in-place shift: both TSA halves shifted (faithful); False = prev only
     num_tokens: int = 16
     latent_layers: int = 3
     world_model_layers: int = 2
@@ -91,7 +92,7 @@ class EchoP(nn.Module):
         self.backbone = Backbone(cfg.backbone)
         self.encoder = BEVEncoder(cfg.dim, cfg.bev_h, cfg.bev_w, cfg.pc_range, cfg.encoder_layers, cfg.heads, cfg.ffn,
                                   cfg.tsa_points, cfg.sca_points, cfg.pillar_heights, cfg.num_cams, cfg.dropout,
-                                  cfg.select_visible)
+                                  cfg.select_visible, cfg.tsa_shift_both)
         self.scene = SceneEncoder(cfg.dim, cfg.heads, cfg.ffn, cfg.num_tokens, cfg.latent_layers, cfg.num_commands,
                                   cfg.tokenlearner_faithful_view)
         self.waypoints = WaypointQueries(cfg.dim, cfg.num_commands, cfg.steps)
