@@ -66,6 +66,26 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _score(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from .metrics import markdown_table, score
+
+    try:
+        with np.load(args.predictions, allow_pickle=False) as f:
+            data = {k: f[k] for k in f.files}
+        result = score(data)
+    except (OSError, ValueError) as e:
+        print(f"echop score: error: {args.predictions}: {e}", file=sys.stderr)
+        return 2
+    print(markdown_table({args.predictions: result}))
+    print(f"{result['num_samples']} valid samples")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=1)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="echop", description="Echo Planning for Autonomous Driving")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -94,6 +114,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("info", help="parameter counts and settings of a model preset")
     p.add_argument("--config", default="paper", help="preset name: paper or tiny")
     p.set_defaults(func=_info)
+
+    p = sub.add_parser("score", help="L2 and collision rate (VAD and UniAD protocols) of a predictions .npz")
+    p.add_argument("predictions", help=".npz with pred_traj, gt_traj, gt_mask, agent_fut_box, agent_fut_mask, agent_category")
+    p.add_argument("--json", help="also write the metrics here")
+    p.set_defaults(func=_score)
     return parser
 
 
