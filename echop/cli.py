@@ -86,6 +86,23 @@ def _score(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    from .config import load
+    from .data.infos import InfoError
+    from .train import CheckpointError, NonFiniteLoss, train
+
+    try:
+        cfg = load(args.preset, args.config, args.overrides)
+        summary = train(cfg, resume=args.resume)
+    except (KeyError, ValueError, InfoError, CheckpointError, NonFiniteLoss) as e:
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        print(f"echop train: error: {msg}", file=sys.stderr)
+        return 2
+    print(json.dumps({"steps": summary["steps"], "last_checkpoint": summary["last_checkpoint"],
+                      "skipped_samples": len(summary["skipped"])}))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="echop", description="Echo Planning for Autonomous Driving")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -119,6 +136,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("predictions", help=".npz with pred_traj, gt_traj, gt_mask, agent_fut_box, agent_fut_mask, agent_category")
     p.add_argument("--json", help="also write the metrics here")
     p.set_defaults(func=_score)
+
+    p = sub.add_parser("train", help="train EchoP (or the SSR baseline with model.cfc=false); works under torchrun")
+    p.add_argument("--preset", default="paper", help="paper or tiny")
+    p.add_argument("--config", help="YAML file of overrides")
+    p.add_argument("--resume", help="checkpoint to continue from, exactly")
+    p.add_argument("overrides", nargs="*", help="key=value, e.g. train_infos=data/infos/synth_train.pkl model.cfc=false")
+    p.set_defaults(func=_train)
     return parser
 
 

@@ -23,3 +23,17 @@ def nusc(tiny_dataset):
 
     root, summary = tiny_dataset
     return NuScenes(summary["version"], str(root), verbose=False)
+
+
+@pytest.fixture(scope="session")
+def infos(tiny_dataset, tmp_path_factory):
+    """Planning infos of the tiny dataset: (train infos, val infos, {split: pickle path})."""
+    from echop.data.infos import load_infos
+    from echop.data.prepare import prepare
+
+    root, summary = tiny_dataset
+    out = tmp_path_factory.mktemp("infos") / "infos_{split}.pkl"
+    paths = prepare(str(root), summary["version"], str(out), log=lambda *_: None)
+    train, _ = load_infos(paths["train"], str(root))
+    val, _ = load_infos(paths["val"], str(root))
+    return train, val, paths

@@ -25,16 +25,6 @@ def _cam_to_lidar(cam: dict) -> np.ndarray:
     return T
 
 
-@pytest.fixture(scope="session")
-def infos(tiny_dataset, tmp_path_factory):
-    root, summary = tiny_dataset
-    out = tmp_path_factory.mktemp("infos") / "infos_{split}.pkl"
-    paths = prepare(str(root), summary["version"], str(out), log=lambda *_: None)
-    train, _ = load_infos(paths["train"], str(root))
-    val, _ = load_infos(paths["val"], str(root))
-    return train, val, paths
-
-
 def test_vad_keys_and_splits(infos, tiny_dataset):
     train, val, paths = infos
     _, summary = tiny_dataset

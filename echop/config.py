@@ -1,0 +1,118 @@
+"""Typed training configuration: nested dataclasses, presets, ``key=value`` / YAML overrides.
+
+Overrides address fields by dotted path (``model.cfc=false``, ``optim.lr=1e-4``); values are parsed as
+YAML scalars. An unknown key is an error that names it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from .data.dataset import DataConfig
+from .model.backbone import BackboneConfig
+from .model.echop import LossWeights, ModelConfig, paper, tiny
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """SSR's optimisation (spec architecture.md section 7)."""
+
+    lr: float = 5e-5
+    weight_decay: float = 0.01
+    backbone_lr_mult: float = 0.1
+    warmup_iters: int = 500
+    warmup_ratio: float = 1.0 / 3
+    min_lr_ratio: float = 1e-3  # cosine decay per epoch down to lr * min_lr_ratio
+    grad_clip: float = 35.0
+    ema_decay: float = 0.999
+    epochs: int = 12
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    model: ModelConfig = field(default_factory=paper)
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    train_infos: str = ""
+    val_infos: str = ""
+    run_dir: str = "runs/echop"
+    batch_size: int = 1  # per process
+    workers: int = 2
+    seed: int = 0
+    amp: str = "bf16"  # "bf16", "fp16" or "none"; autocast is used on GPU only
+    max_steps: int = 0  # stop after this many optimizer steps (0: train all epochs)
+    save_every: int = 0  # also checkpoint every N steps (0: at epoch ends only)
+    keep_last: int = 3
+    max_nonfinite: int = 5  # consecutive non-finite losses before training stops
+    log_every: int = 10
+
+
+def preset(name: str) -> TrainConfig:
+    if name == "paper":
+        return TrainConfig()
+    if name == "tiny":
+        model = tiny()
+        return TrainConfig(model=model, data=DataConfig(image_size=model.image_size), workers=0, amp="none",
+                           optim=OptimConfig(lr=2e-4, warmup_iters=10, epochs=2))
+    raise ValueError(f"unknown preset {name!r}; choose from paper, tiny")
+
+
+NESTED = {"model": ModelConfig, "data": DataConfig, "optim": OptimConfig, "backbone": BackboneConfig, "loss": LossWeights}
+
+
+def apply(cfg, updates: dict, prefix: str = ""):
+    """Return ``cfg`` with nested ``updates`` applied; unknown keys raise ``KeyError`` with their path."""
+    fields = {f.name: f for f in dataclasses.fields(cfg)}
+    changes = {}
+    for key, value in updates.items():
+        path = f"{prefix}{key}"
+        if key not in fields:
+            raise KeyError(f"unknown config key {path!r}; valid keys here: {', '.join(sorted(fields))}")
+        current = getattr(cfg, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise KeyError(f"config key {path!r} is a section; set its fields, e.g. {path}.<field>=...")
+            changes[key] = apply(current, value, f"{path}.")
+        else:
+            if isinstance(current, tuple) and isinstance(value, list):
+                value = tuple(value)
+            changes[key] = value
+    return dataclasses.replace(cfg, **changes)
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """``["model.cfc=false", "optim.lr=1e-4"]`` -> nested dict."""
+    out: dict = {}
+    for item in items:
+        if "=" not in item:
+            raise KeyError(f"override {item!r} must look like key=value")
+        key, raw = item.split("=", 1)
+        node = out
+        parts = key.strip().split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = yaml.safe_load(raw)
+    return out
+
+
+def load(preset_name: str, yaml_file: str | None = None, overrides: list[str] | None = None) -> TrainConfig:
+    cfg = preset(preset_name)
+    if yaml_file:
+        data = yaml.safe_load(Path(yaml_file).read_text()) or {}
+        if not isinstance(data, dict):
+            raise KeyError(f"{yaml_file} must hold a mapping of config keys")
+        cfg = apply(cfg, data)
+    return apply(cfg, parse_overrides(overrides or []))
+
+
+def to_dict(cfg) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(data: dict) -> TrainConfig:
+    """Rebuild a config saved in a checkpoint (missing fields take today's defaults)."""
+    return apply(TrainConfig(), data)

@@ -1,0 +1,235 @@
+"""``echop train``: AdamW, warm-up + per-epoch cosine, gradient clipping, EMA, checkpoints with exact
+resume, non-finite-loss handling, TensorBoard, DDP through ``torchrun`` (gloo on CPU, NCCL on GPU).
+
+Run directory: ``config.json``, ``tb/`` (TensorBoard), ``train.log``, ``checkpoints/step_XXXXXXX.pt``
+(the last ``keep_last``) and ``checkpoints/best.pt``. "Best" is the lowest epoch-mean training
+trajectory loss until the evaluation command provides a validation metric.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import warnings
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, DistributedSampler, Sampler
+
+from . import __version__
+from .config import TrainConfig, from_dict
+from .data.dataset import PlanningDataset, SkippedSamples, collate
+from .data.infos import load_infos
+from .model.echop import EchoP
+
+
+class CheckpointError(RuntimeError):
+    """A truncated, corrupt or mismatched checkpoint; the message names the file."""
+
+
+class NonFiniteLoss(RuntimeError):
+    pass
+
+
+def lr_factor(step: int, epoch: int, cfg) -> float:
+    """mmcv's CosineAnnealing (by epoch, min_lr_ratio) with a linear warm-up over iterations from warmup_ratio."""
+    o = cfg.optim
+    cos = o.min_lr_ratio + (1 - o.min_lr_ratio) * (1 + math.cos(math.pi * epoch / o.epochs)) / 2
+    if step < o.warmup_iters:
+        return cos * (o.warmup_ratio + (1 - o.warmup_ratio) * step / o.warmup_iters)
+    return cos
+
+
+class SkipFirst(Sampler):
+    """The sampler's order with its first ``skip`` indices left out (resuming inside an epoch)."""
+
+    def __init__(self, sampler: Sampler, skip: int):
+        self.sampler, self.skip = sampler, skip
+
+    def __iter__(self):
+        it = iter(self.sampler)
+        for _ in range(self.skip):
+            next(it, None)
+        return it
+
+    def __len__(self) -> int:
+        return max(0, len(self.sampler) - self.skip)
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """Atomic: write a temp file in the same folder, then rename over the target."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:
+        raise CheckpointError(f"checkpoint {path} is truncated or corrupt ({type(e).__name__}: {e}); "
+                              f"resume from an earlier one in the same folder") from None
+    if not isinstance(state, dict) or "model" not in state or "config" not in state:
+        raise CheckpointError(f"{path} is not an echop checkpoint (no 'model'/'config' entries)")
+    return state
+
+
+def _rng_state() -> dict:
+    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
+
+
+def _set_rng_state(s: dict) -> None:
+    random.setstate(s["python"]), np.random.set_state(s["numpy"]), torch.set_rng_state(s["torch"])
+    if s["cuda"]:
+        torch.cuda.set_rng_state_all(s["cuda"])
+
+
+def param_groups(model: EchoP, cfg: TrainConfig) -> list[dict]:
+    backbone = [p for p in model.backbone.parameters() if p.requires_grad]
+    ids = {id(p) for p in backbone}
+    rest = [p for p in model.parameters() if p.requires_grad and id(p) not in ids]
+    o = cfg.optim
+    return [{"params": backbone, "lr": o.lr * o.backbone_lr_mult, "base_lr": o.lr * o.backbone_lr_mult},
+            {"params": rest, "lr": o.lr, "base_lr": o.lr}]
+
+
+def _to(batch: dict, device) -> dict:
+    return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+def train(cfg: TrainConfig, resume: str | None = None, log=print) -> dict:
+    """Train; returns a summary (steps, last losses, checkpoint paths). Works under ``torchrun``."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
+    if world > 1 and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    state = None
+    if resume:
+        state = load_checkpoint(resume)
+        saved = from_dict(state["config"])
+        if asdict(saved.model) != asdict(cfg.model):
+            raise CheckpointError(f"checkpoint {resume} was trained with another model config; "
+                                  f"resume with the config saved inside it (see {Path(resume).parent.parent}/config.json)")
+    random.seed(cfg.seed), np.random.seed(cfg.seed), torch.manual_seed(cfg.seed)
+    model = EchoP(cfg.model).to(device)
+    ema = EchoP(cfg.model).to(device).eval()
+    ema.load_state_dict(model.state_dict())
+    for p in ema.parameters():
+        p.requires_grad_(False)
+    opt = torch.optim.AdamW(param_groups(model, cfg), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+    use_amp = device.type == "cuda" and cfg.amp != "none"
+    scaler = torch.amp.GradScaler("cuda", enabled=use_amp and cfg.amp == "fp16")
+    infos, _ = load_infos(cfg.train_infos)
+    dataset = PlanningDataset(infos, cfg.data, train=True, seed=cfg.seed)
+    step, epoch, in_epoch, best = 0, 0, 0, math.inf
+    if state is not None:
+        model.load_state_dict(state["model"]), ema.load_state_dict(state["ema"]), opt.load_state_dict(state["optimizer"])
+        scaler.load_state_dict(state["scaler"])
+        step, epoch, in_epoch, best = state["step"], state["epoch"], state["step_in_epoch"], state["best"]
+        _set_rng_state(state["rng"])
+    net = nn.parallel.DistributedDataParallel(model, find_unused_parameters=True) if world > 1 else model
+    run = Path(cfg.run_dir)
+    ckpt_dir = run / "checkpoints"
+    writer = None
+    if rank == 0:
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
+        (run / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(run / "tb"))
+    skipped, nonfinite, history = SkippedSamples(), 0, []
+
+    def checkpoint(name: str) -> Path:
+        path = ckpt_dir / name
+        save_checkpoint(path, {"model": model.state_dict(), "ema": ema.state_dict(), "optimizer": opt.state_dict(),
+                               "scaler": scaler.state_dict(), "rng": _rng_state(), "step": step, "epoch": epoch,
+                               "step_in_epoch": in_epoch, "best": best, "config": asdict(cfg), "code_version": __version__})
+        if name.startswith("step_"):
+            for old in sorted(ckpt_dir.glob("step_*.pt"))[: -cfg.keep_last]:
+                old.unlink()
+        return path
+
+    from tqdm import tqdm
+
+    done = False
+    while epoch < cfg.optim.epochs and not done:
+        sampler = DistributedSampler(dataset, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed)
+        sampler.set_epoch(epoch)
+        dataset.set_epoch(epoch)
+        loader = DataLoader(dataset, batch_size=cfg.batch_size, sampler=SkipFirst(sampler, in_epoch * cfg.batch_size),
+                            num_workers=cfg.workers, collate_fn=collate, pin_memory=device.type == "cuda", drop_last=True,
+                            generator=torch.Generator().manual_seed(cfg.seed + epoch))  # keeps the global RNG untouched
+        epoch_traj = []
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.optim.epochs}", disable=rank != 0, dynamic_ncols=True)
+        for batch in bar:
+            skipped.update(batch)
+            if "img" not in batch:  # every sample of the batch was corrupt (data.on_corrupt=skip)
+                in_epoch += 1
+                continue
+            for g in opt.param_groups:
+                g["lr"] = g["base_lr"] * lr_factor(step, epoch, cfg)
+            net.train()
+            with torch.autocast(device.type, dtype=torch.bfloat16 if cfg.amp == "bf16" else torch.float16, enabled=use_amp):
+                losses = net(_to(batch, device))["losses"]
+            total = losses["total"]
+            if not torch.isfinite(total):
+                nonfinite += 1
+                warnings.warn(f"non-finite loss ({float(total)}) at step {step}, samples {batch['token']}: step skipped")
+                if nonfinite >= cfg.max_nonfinite:
+                    raise NonFiniteLoss(f"{nonfinite} non-finite losses in a row (last samples {batch['token']}); "
+                                        f"stopping. The last good checkpoint in {ckpt_dir} is intact")
+                opt.zero_grad(set_to_none=True)
+                in_epoch += 1
+                continue
+            nonfinite = 0
+            opt.zero_grad(set_to_none=True)
+            scaler.scale(total).backward()
+            scaler.unscale_(opt)
+            nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip)
+            scaler.step(opt)
+            scaler.update()
+            with torch.no_grad():
+                for e, p in zip(ema.parameters(), model.parameters()):
+                    e.lerp_(p, 1 - cfg.optim.ema_decay)
+                for e, b in zip(ema.buffers(), model.buffers()):
+                    e.copy_(b)
+            step, in_epoch = step + 1, in_epoch + 1
+            values = {k: float(v.detach()) for k, v in losses.items()}
+            history.append(values)
+            epoch_traj.append(values["traj"])
+            if rank == 0:
+                bar.set_postfix({k: f"{v:.3f}" for k, v in values.items()})
+                if step % cfg.log_every == 0 or step == 1:
+                    for k, v in values.items():
+                        writer.add_scalar(f"loss/{k}", v, step)
+                    writer.add_scalar("lr", opt.param_groups[1]["lr"], step)
+                if cfg.save_every and step % cfg.save_every == 0:
+                    checkpoint(f"step_{step:07d}.pt")
+            if cfg.max_steps and step >= cfg.max_steps:
+                done = True
+                break
+        if not done:
+            epoch, in_epoch = epoch + 1, 0
+            mean_traj = float(np.mean(epoch_traj)) if epoch_traj else math.inf
+            if rank == 0:
+                if mean_traj < best:
+                    best = mean_traj
+                    checkpoint("best.pt")
+                checkpoint(f"step_{step:07d}.pt")
+    last = None
+    if rank == 0:
+        last = checkpoint(f"step_{step:07d}.pt")
+        writer.close()
+        log(skipped.report())
+    return {"steps": step, "epoch": epoch, "losses": history, "last_checkpoint": str(last) if last else None,
+            "skipped": list(skipped.tokens)}

@@ -1,0 +1,88 @@
+"""Training: exact resume, non-finite losses, checkpoints, config overrides, DDP over gloo."""
+
+from __future__ import annotations
+
+import os
+import pickle
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from echop import cli
+from echop.config import load
+from echop.train import CheckpointError, NonFiniteLoss, load_checkpoint, lr_factor, train
+
+
+def _cfg(infos, run_dir, *extra):
+    return load("tiny", None, [f"train_infos={infos}", f"run_dir={run_dir}", "data.photometric=true", *extra])
+
+
+@pytest.fixture(scope="module")
+def train_infos(infos):
+    return str(infos[2]["train"])
+
+
+def test_resume_is_exact(train_infos, tmp_path):
+    straight = train(_cfg(train_infos, tmp_path / "a", "max_steps=4", "save_every=2"), log=lambda *_: None)
+    first = train(_cfg(train_infos, tmp_path / "b", "max_steps=2"), log=lambda *_: None)
+    resumed = train(_cfg(train_infos, tmp_path / "b", "max_steps=4"), resume=first["last_checkpoint"], log=lambda *_: None)
+    assert [h["total"] for h in straight["losses"]] == [h["total"] for h in first["losses"] + resumed["losses"]]
+    a, b = load_checkpoint(straight["last_checkpoint"]), load_checkpoint(resumed["last_checkpoint"])
+    assert a["step"] == b["step"] == 4
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    for k in a["ema"]:
+        assert torch.equal(a["ema"][k], b["ema"][k]), k
+    assert a["config"]["model"]["dim"] == 32  # the config travels inside the checkpoint
+
+
+def test_bad_checkpoints(train_infos, tmp_path):
+    run = train(_cfg(train_infos, tmp_path / "r", "max_steps=1"), log=lambda *_: None)
+    good = run["last_checkpoint"]
+    data = open(good, "rb").read()
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        train(_cfg(train_infos, tmp_path / "r"), resume=str(truncated))
+    with pytest.raises(CheckpointError, match="another model config"):
+        train(_cfg(train_infos, tmp_path / "r", "model.num_tokens=4"), resume=good)
+    assert load_checkpoint(good)["step"] == 1  # untouched
+
+
+def test_non_finite_losses_stop_training_and_keep_the_last_checkpoint(train_infos, tmp_path):
+    run = train(_cfg(train_infos, tmp_path / "n", "max_steps=1"), log=lambda *_: None)
+    before = open(run["last_checkpoint"], "rb").read()
+    data = pickle.loads(open(train_infos, "rb").read())
+    for info in data["infos"]:
+        info["gt_ego_fut_trajs"] = np.full((6, 2), np.nan, np.float32)
+    bad = tmp_path / "nan_infos.pkl"
+    bad.write_bytes(pickle.dumps(data))
+    with pytest.warns(UserWarning, match="non-finite loss .* samples"), pytest.raises(NonFiniteLoss, match="2 non-finite"):
+        train(_cfg(str(bad), tmp_path / "n", "max_nonfinite=2"), resume=run["last_checkpoint"], log=lambda *_: None)
+    assert open(run["last_checkpoint"], "rb").read() == before
+
+
+def test_schedule_and_config_errors(capsys):
+    cfg = load("paper")
+    assert lr_factor(0, 0, cfg) == pytest.approx(1 / 3)
+    assert lr_factor(500, 0, cfg) == pytest.approx(1.0)
+    assert lr_factor(10_000, 12, cfg) == pytest.approx(1e-3)
+    assert lr_factor(10_000, 6, cfg) == pytest.approx(1e-3 + (1 - 1e-3) / 2)
+    with pytest.raises(KeyError, match="unknown config key 'optim.learning_rate'"):
+        load("tiny", None, ["optim.learning_rate=1"])
+    assert cli.main(["train", "--preset", "tiny", "model.foo=1"]) == 2
+    assert "unknown config key 'model.foo'" in capsys.readouterr().err
+    assert load("tiny", None, ["model.cfc=false", "optim.lr=1e-3"]).model.cfc is False
+
+
+def test_ddp_two_processes_over_gloo(train_infos, tmp_path):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29533", "-m", "echop.cli",
+           "train", "--preset", "tiny", f"train_infos={train_infos}", f"run_dir={tmp_path / 'ddp'}", "max_steps=2"]
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    ckpt = load_checkpoint(sorted((tmp_path / "ddp" / "checkpoints").glob("step_*.pt"))[-1])
+    assert ckpt["step"] == 2
