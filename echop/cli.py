@@ -103,6 +103,19 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _eval(args: argparse.Namespace) -> int:
+    from .data.infos import InfoError
+    from .evaluate import evaluate
+    from .train import CheckpointError
+
+    try:
+        evaluate(args.checkpoint, args.infos, args.out, args.weights, args.max_samples)
+    except (InfoError, CheckpointError, ValueError) as e:
+        print(f"echop eval: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="echop", description="Echo Planning for Autonomous Driving")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -143,6 +156,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", help="checkpoint to continue from, exactly")
     p.add_argument("overrides", nargs="*", help="key=value, e.g. train_infos=data/infos/synth_train.pkl model.cfc=false")
     p.set_defaults(func=_train)
+
+    p = sub.add_parser("eval", help="open-loop evaluation of a checkpoint on the val infos")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--infos", help="val info pickle (default: val_infos of the checkpoint's config)")
+    p.add_argument("--out", default="runs/eval", help="folder for predictions.npz and metrics.json")
+    p.add_argument("--weights", choices=("ema", "raw"), default="ema")
+    p.add_argument("--max-samples", type=int, default=0)
+    p.set_defaults(func=_eval)
     return parser
 
 

@@ -86,3 +86,24 @@ def test_ddp_two_processes_over_gloo(train_infos, tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     ckpt = load_checkpoint(sorted((tmp_path / "ddp" / "checkpoints").glob("step_*.pt"))[-1])
     assert ckpt["step"] == 2
+
+
+def test_eval_writes_predictions_metrics_and_consistency(train_infos, infos, tmp_path, capsys):
+    run = train(_cfg(train_infos, tmp_path / "e", "max_steps=1"), log=lambda *_: None)
+    val = str(infos[2]["val"])
+    assert cli.main(["eval", "--checkpoint", run["last_checkpoint"], "--infos", val, "--out", str(tmp_path / "ev")]) == 0
+    printed = capsys.readouterr().out
+    assert "| EchoP | UniAD (at step) |" in printed and "constant velocity" in printed and "L_curbev" in printed
+    import json
+
+    m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    n_valid = sum(bool(i["fut_valid_flag"]) for i in infos[1])
+    assert m["model"]["num_samples"] == n_valid and m["L_curbev"] > 0
+    assert sum(c["num_samples"] for c in m["per_command"].values()) == n_valid
+    with np.load(tmp_path / "ev" / "predictions.npz") as f:
+        from echop.metrics import score
+
+        assert score({k: f[k] for k in f.files})["vad"] == m["model"]["vad"]
+    # The constant-velocity baseline is exact on a straight constant-speed future, so it must beat a
+    # barely trained model on L2.
+    assert m["constant_velocity"]["vad"]["L2"]["avg"] < m["model"]["vad"]["L2"]["avg"]

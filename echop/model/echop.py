@@ -171,6 +171,22 @@ class EchoP(nn.Module):
         out["losses"] = losses
         return out
 
+    @torch.no_grad()
+    def consistency(self, batch: dict) -> torch.Tensor:
+        """The paper's temporal-consistency metric L_curbev [B] for any checkpoint: run the cycle
+        Current -> Future -> Current without gradient and compare the echo with B_t. A model trained
+        without CFC runs the echo with its own (forward) waypoint queries and world model."""
+        cmd = batch["ego_fut_cmd"].argmax(-1)
+        prev_bev = self.history_bev(batch["img"][:, :-1], batch["lidar2img"][:, :-1], batch["can_bus"][:, :-1])
+        bev = self.bev(batch["img"][:, -1], batch["lidar2img"][:, -1], batch["can_bus"][:, -1], prev_bev)
+        trajs, s, _ = self.plan(bev, cmd, self.waypoints)
+        fut = self.world(s, select_command(trajs, cmd), original=bev)
+        rev = self.reverse[cmd]
+        queries = self.echo_waypoints if (self.cfg.cfc and self.echo_waypoints is not None) else self.waypoints
+        echo_trajs, echo_s, _ = self.plan(fut, rev, queries)
+        cur = (self.echo_world or self.world)(echo_s, select_command(echo_trajs, rev), original=fut)
+        return ((cur - bev) ** 2).mean(dim=(1, 2))
+
     def parameter_counts(self) -> dict[str, int]:
         training_only = sum(p.numel() for name in self.TRAINING_ONLY if getattr(self, name) is not None
                             for p in getattr(self, name).parameters())

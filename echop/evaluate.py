@@ -1,0 +1,97 @@
+"""``echop eval``: run a checkpoint on the val split, write ``predictions.npz`` (the ``score`` format) and
+``metrics.json``, print the open-loop table (both protocols), a per-command breakdown, the temporal
+consistency L_curbev, and the constant-velocity baseline scored the same way.
+
+Agents in the occupancy follow VAD's test pipeline (spec metrics.md section 3.2): GT boxes of the current
+keyframe with at least one LiDAR point, centre inside the pc_range window (|x| < 15 m, |y| < 30 m) and of a
+detection class, propagated along their annotated futures.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from .config import from_dict
+from .data.dataset import PlanningDataset, collate
+from .data.infos import NAME_MAPPING, PC_RANGE, load_infos
+from .labels import COMMANDS
+from .metrics import aggregate, markdown_table, per_step
+from .model.echop import EchoP
+from .train import load_checkpoint
+
+
+def agent_futures(info: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Future boxes [6, A, 5] (x, y, yaw, l, w), masks [6, A] and names [A] of the scored agents of one info."""
+    boxes = np.asarray(info["gt_boxes"], np.float64).reshape(-1, 7)
+    names = np.asarray(info["gt_names"])
+    keep = (np.asarray(info["valid_flag"], bool) & (np.abs(boxes[:, 0]) < PC_RANGE[3]) & (np.abs(boxes[:, 1]) < PC_RANGE[4])
+            & np.array([n in NAME_MAPPING for n in names], bool))
+    boxes, names = boxes[keep], names[keep]
+    offs = np.asarray(info["gt_agent_fut_trajs"], np.float64).reshape(-1, 6, 2)[keep]
+    dyaw = np.asarray(info["gt_agent_fut_yaw"], np.float64).reshape(-1, 6)[keep]
+    mask = np.asarray(info["gt_agent_fut_masks"], np.float64).reshape(-1, 6)[keep]
+    yaw = -boxes[:, 6] - np.pi / 2  # mmdet3d SECOND yaw -> nuScenes yaw
+    xy = boxes[:, None, :2] + np.cumsum(offs, axis=1)
+    yaws = yaw[:, None] + np.cumsum(dyaw, axis=1)
+    fut = np.concatenate([xy, yaws[..., None], np.repeat(boxes[:, None, [4, 3]], 6, axis=1)], -1)  # l, w
+    return fut.transpose(1, 0, 2), mask.T, names
+
+
+def constant_velocity(info: dict) -> np.ndarray:
+    """Positions [6, 2] continuing the last observed 0.5 s displacement."""
+    v = np.asarray(info["gt_ego_his_trajs"], np.float64)[-1]
+    return v[None] * np.arange(1, 7)[:, None]
+
+
+def evaluate(checkpoint: str, infos_path: str | None, out_dir: str, weights: str = "ema", max_samples: int = 0,
+             log=print) -> dict:
+    state = load_checkpoint(checkpoint)
+    cfg = from_dict(state["config"])
+    model = EchoP(cfg.model)
+    model.load_state_dict(state["ema" if weights == "ema" else "model"])
+    model.eval()
+    infos, _ = load_infos(infos_path or cfg.val_infos)
+    if max_samples:
+        infos = infos[:max_samples]
+    ds = PlanningDataset(infos, cfg.data, train=False, seed=cfg.seed)
+    loader = DataLoader(ds, batch_size=1, shuffle=False, num_workers=cfg.workers, collate_fn=collate)
+    preds, consistency = [], []
+    from tqdm import tqdm
+
+    with torch.no_grad():
+        for batch in tqdm(loader, desc="eval", dynamic_ncols=True):
+            if "img" not in batch:
+                continue
+            out = model(batch)
+            preds.append(out["traj"][0].cumsum(0).numpy())
+            consistency.append(float(model.consistency(batch)[0]))
+    A = max(1, max(len(agent_futures(i)[2]) for i in infos))
+    arrays = {"pred_traj": np.stack(preds), "gt_traj": np.stack([np.cumsum(i["gt_ego_fut_trajs"], 0) for i in infos]),
+              "gt_mask": np.stack([np.asarray(i["gt_ego_fut_masks"]) * bool(i["fut_valid_flag"]) for i in infos]),
+              "agent_fut_box": np.zeros((len(infos), 6, A, 5)), "agent_fut_mask": np.zeros((len(infos), 6, A)),
+              "agent_category": np.full((len(infos), A), "", dtype="<U40")}
+    for n, info in enumerate(infos):
+        fut, mask, names = agent_futures(info)
+        k = len(names)
+        arrays["agent_fut_box"][n, :, :k], arrays["agent_fut_mask"][n, :, :k], arrays["agent_category"][n, :k] = fut, mask, names
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez(out / "predictions.npz", **arrays)
+    l2, col, valid = per_step(arrays)
+    cmds = np.array([int(np.argmax(i["gt_ego_fut_cmd"])) for i in infos])
+    baseline = dict(arrays, pred_traj=np.stack([constant_velocity(i) for i in infos]))
+    metrics = {"checkpoint": str(checkpoint), "weights": weights, "model": aggregate(l2, col, valid),
+               "per_command": {c: aggregate(l2, col, valid & (cmds == k)) for k, c in enumerate(COMMANDS)},
+               "constant_velocity": aggregate(*per_step(baseline)),
+               "L_curbev": float(np.mean(consistency)), "num_infos": len(infos)}
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    table = markdown_table({"EchoP" if cfg.model.cfc else "SSR": metrics["model"], "constant velocity": metrics["constant_velocity"]})
+    log(table)
+    log(markdown_table({f"command {c}": m for c, m in metrics["per_command"].items() if m["num_samples"]}))
+    log(f"temporal consistency L_curbev: {metrics['L_curbev']:.4f} over {len(consistency)} samples")
+    return metrics
