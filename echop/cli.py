@@ -116,6 +116,18 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ablate(args: argparse.Namespace) -> int:
+    from .ablate import ablate
+    from .data.infos import InfoError
+
+    try:
+        ablate(args.preset, args.out, args.overrides, [s for s in args.only.split(";") if s] if args.only else None)
+    except (KeyError, ValueError, InfoError) as e:
+        print(f"echop ablate: error: {e.args[0] if isinstance(e, KeyError) else e}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="echop", description="Echo Planning for Autonomous Driving")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -164,6 +176,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", choices=("ema", "raw"), default="ema")
     p.add_argument("--max-samples", type=int, default=0)
     p.set_defaults(func=_eval)
+
+    p = sub.add_parser("ablate", help="train + evaluate the ablation list and write one comparison table")
+    p.add_argument("--preset", default="tiny")
+    p.add_argument("--out", default="runs/ablations")
+    p.add_argument("--only", help="';'-separated subset of the ablation names")
+    p.add_argument("overrides", nargs="*", help="key=value applied to every run (train_infos=..., val_infos=..., max_steps=...)")
+    p.set_defaults(func=_ablate)
     return parser
 
 

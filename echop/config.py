@@ -34,6 +34,7 @@ class OptimConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
+    planner: str = "echop"  # "echop" (EchoP / SSR with model.cfc=false) or "ego_mlp" (the AD-MLP-style baseline)
     model: ModelConfig = field(default_factory=paper)
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -78,10 +79,26 @@ def apply(cfg, updates: dict, prefix: str = ""):
                 raise KeyError(f"config key {path!r} is a section; set its fields, e.g. {path}.<field>=...")
             changes[key] = apply(current, value, f"{path}.")
         else:
-            if isinstance(current, tuple) and isinstance(value, list):
-                value = tuple(value)
-            changes[key] = value
+            changes[key] = _coerce(path, current, value)
     return dataclasses.replace(cfg, **changes)
+
+
+def _coerce(path: str, current, value):
+    """Give ``value`` the type of the field's current value (YAML reads ``1e-3`` as a string)."""
+    try:
+        if isinstance(current, bool):
+            if not isinstance(value, bool):
+                raise ValueError
+            return value
+        if isinstance(current, (int, float)) and isinstance(value, (int, float, str)) and not isinstance(value, bool):
+            return type(current)(float(value)) if isinstance(current, float) else int(value)
+        if isinstance(current, tuple) and isinstance(value, (list, tuple)):
+            return tuple(value)
+        if isinstance(current, str) and not isinstance(value, str):
+            return str(value)
+    except (TypeError, ValueError):
+        raise KeyError(f"config key {path!r} expects a {type(current).__name__}, got {value!r}") from None
+    return value
 
 
 def parse_overrides(items: list[str]) -> dict:

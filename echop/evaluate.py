@@ -22,7 +22,7 @@ from .data.infos import NAME_MAPPING, PC_RANGE, load_infos
 from .labels import COMMANDS
 from .metrics import aggregate, markdown_table, per_step
 from .model.echop import EchoP
-from .train import load_checkpoint
+from .train import build_model, load_checkpoint
 
 
 def agent_futures(info: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -52,7 +52,7 @@ def evaluate(checkpoint: str, infos_path: str | None, out_dir: str, weights: str
              log=print) -> dict:
     state = load_checkpoint(checkpoint)
     cfg = from_dict(state["config"])
-    model = EchoP(cfg.model)
+    model = build_model(cfg)
     model.load_state_dict(state["ema" if weights == "ema" else "model"])
     model.eval()
     infos, _ = load_infos(infos_path or cfg.val_infos)
@@ -69,7 +69,8 @@ def evaluate(checkpoint: str, infos_path: str | None, out_dir: str, weights: str
                 continue
             out = model(batch)
             preds.append(out["traj"][0].cumsum(0).numpy())
-            consistency.append(float(model.consistency(batch)[0]))
+            if isinstance(model, EchoP):
+                consistency.append(float(model.consistency(batch)[0]))
     A = max(1, max(len(agent_futures(i)[2]) for i in infos))
     arrays = {"pred_traj": np.stack(preds), "gt_traj": np.stack([np.cumsum(i["gt_ego_fut_trajs"], 0) for i in infos]),
               "gt_mask": np.stack([np.asarray(i["gt_ego_fut_masks"]) * bool(i["fut_valid_flag"]) for i in infos]),
@@ -88,10 +89,12 @@ def evaluate(checkpoint: str, infos_path: str | None, out_dir: str, weights: str
     metrics = {"checkpoint": str(checkpoint), "weights": weights, "model": aggregate(l2, col, valid),
                "per_command": {c: aggregate(l2, col, valid & (cmds == k)) for k, c in enumerate(COMMANDS)},
                "constant_velocity": aggregate(*per_step(baseline)),
-               "L_curbev": float(np.mean(consistency)), "num_infos": len(infos)}
+               "L_curbev": float(np.mean(consistency)) if consistency else None, "num_infos": len(infos)}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
-    table = markdown_table({"EchoP" if cfg.model.cfc else "SSR": metrics["model"], "constant velocity": metrics["constant_velocity"]})
+    name = "ego-status MLP" if cfg.planner == "ego_mlp" else "EchoP" if cfg.model.cfc else "SSR"
+    table = markdown_table({name: metrics["model"], "constant velocity": metrics["constant_velocity"]})
     log(table)
     log(markdown_table({f"command {c}": m for c, m in metrics["per_command"].items() if m["num_samples"]}))
-    log(f"temporal consistency L_curbev: {metrics['L_curbev']:.4f} over {len(consistency)} samples")
+    if consistency:
+        log(f"temporal consistency L_curbev: {metrics['L_curbev']:.4f} over {len(consistency)} samples")
     return metrics

@@ -26,6 +26,7 @@ from .config import TrainConfig, from_dict
 from .data.dataset import PlanningDataset, SkippedSamples, collate
 from .data.infos import load_infos
 from .model.echop import EchoP
+from .model.ego_mlp import EgoStatusMLP
 
 
 class CheckpointError(RuntimeError):
@@ -93,8 +94,16 @@ def _set_rng_state(s: dict) -> None:
         torch.cuda.set_rng_state_all(s["cuda"])
 
 
-def param_groups(model: EchoP, cfg: TrainConfig) -> list[dict]:
-    backbone = [p for p in model.backbone.parameters() if p.requires_grad]
+def build_model(cfg: TrainConfig) -> nn.Module:
+    if cfg.planner == "echop":
+        return EchoP(cfg.model)
+    if cfg.planner == "ego_mlp":
+        return EgoStatusMLP()
+    raise ValueError(f"planner must be 'echop' or 'ego_mlp', got {cfg.planner!r}")
+
+
+def param_groups(model: nn.Module, cfg: TrainConfig) -> list[dict]:
+    backbone = [p for p in model.backbone.parameters() if p.requires_grad] if hasattr(model, "backbone") else []
     ids = {id(p) for p in backbone}
     rest = [p for p in model.parameters() if p.requires_grad and id(p) not in ids]
     o = cfg.optim
@@ -117,12 +126,12 @@ def train(cfg: TrainConfig, resume: str | None = None, log=print) -> dict:
     if resume:
         state = load_checkpoint(resume)
         saved = from_dict(state["config"])
-        if asdict(saved.model) != asdict(cfg.model):
+        if asdict(saved.model) != asdict(cfg.model) or saved.planner != cfg.planner:
             raise CheckpointError(f"checkpoint {resume} was trained with another model config; "
                                   f"resume with the config saved inside it (see {Path(resume).parent.parent}/config.json)")
     random.seed(cfg.seed), np.random.seed(cfg.seed), torch.manual_seed(cfg.seed)
-    model = EchoP(cfg.model).to(device)
-    ema = EchoP(cfg.model).to(device).eval()
+    model = build_model(cfg).to(device)
+    ema = build_model(cfg).to(device).eval()
     ema.load_state_dict(model.state_dict())
     for p in ema.parameters():
         p.requires_grad_(False)

@@ -107,3 +107,30 @@ def test_eval_writes_predictions_metrics_and_consistency(train_infos, infos, tmp
     # The constant-velocity baseline is exact on a straight constant-speed future, so it must beat a
     # barely trained model on L2.
     assert m["constant_velocity"]["vad"]["L2"]["avg"] < m["model"]["vad"]["L2"]["avg"]
+
+
+def test_ego_mlp_baseline_trains_with_the_same_engine(train_infos, infos, tmp_path, capsys):
+    cfg = _cfg(train_infos, tmp_path / "mlp", "planner=ego_mlp", "max_steps=20", "optim.lr=1e-3", "optim.warmup_iters=1")
+    run = train(cfg, log=lambda *_: None)
+    losses = [h["traj"] for h in run["losses"]]
+    assert np.mean(losses[-5:]) < np.mean(losses[:5])  # it learns
+    assert cli.main(["eval", "--checkpoint", run["last_checkpoint"], "--infos", str(infos[2]["val"]),
+                     "--out", str(tmp_path / "mlp_eval")]) == 0
+    assert "| ego-status MLP |" in capsys.readouterr().out
+
+
+def test_ablation_runner_writes_one_table(train_infos, infos, tmp_path):
+    from echop.ablate import ablate
+
+    res = ablate("tiny", str(tmp_path / "abl"), [f"train_infos={train_infos}", f"val_infos={infos[2]['val']}", "max_steps=1"],
+                 only=["EchoP (CFC)", "SSR (no CFC, λ_futbev=1.0)"], log=lambda *_: None)
+    table = (tmp_path / "abl" / "ablations.md").read_text()
+    assert "| EchoP (CFC) |" in table and "| SSR (no CFC, λ_futbev=1.0) |" in table
+    assert set(res) == {"EchoP (CFC)", "SSR (no CFC, λ_futbev=1.0)"}
+
+
+def test_override_types_are_coerced():
+    cfg = load("tiny", None, ["optim.lr=1e-3", "max_steps=5", "model.cfc=false", "data.image_size=[320, 180]"])
+    assert cfg.optim.lr == 1e-3 and isinstance(cfg.optim.lr, float) and cfg.data.image_size == (320, 180)
+    with pytest.raises(KeyError, match="expects a bool"):
+        load("tiny", None, ["model.cfc=maybe"])

@@ -211,7 +211,7 @@ def agent_labels(nusc, sample: dict, T_global_to_lidar: np.ndarray) -> dict[str,
         "gt_boxes": np.concatenate([locs, dims, -yaws[:, None] - np.pi / 2], axis=1).astype(np.float32),
         "gt_names": names, "gt_velocity": vel.astype(np.float32), "num_lidar_pts": num_lidar,
         "num_radar_pts": num_radar, "valid_flag": (num_lidar + num_radar) > 0,
-        "gt_agent_fut_trajs": fut_trajs.reshape(n, -1), "gt_agent_fut_masks": fut_masks,
+        "gt_agent_fut_trajs": fut_trajs.reshape(n, FUTURE_STEPS * 2), "gt_agent_fut_masks": fut_masks,
         "gt_agent_lcf_feat": lcf, "gt_agent_fut_yaw": fut_yaw, "gt_agent_fut_goal": goal,
     }
 

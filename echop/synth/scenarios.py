@@ -124,7 +124,7 @@ def intersection(rng: np.random.Generator) -> World:
     spawn_p = float(rng.uniform(0.35, 0.8))
     for s in np.linspace(0, 80, int(rng.integers(4, 12))):
         IntersectionEnv._spawn_vehicle(host, s)
-    destination = rng.choice(["o1", "o2", "o3"], p=[0.38, 0.24, 0.38])  # left, straight, right
+    destination = rng.choice(["o1", "o2", "o3"], p=[0.45, 0.17, 0.38])  # left, straight, right
     ego = _make_ego(road, ("o0", "ir0", 0), float(rng.uniform(15, 45)), float(rng.uniform(5, 8.5)))
     host.controlled_vehicles = [ego]
     route = road.network.shortest_path("o0", destination)
@@ -160,7 +160,7 @@ def roundabout(rng: np.random.Generator) -> World:
                                                   "neighbour_vehicles_connected_lanes": True})
     RoundaboutEnv._make_road(host)
     road = host.road
-    exit_node = str(rng.choice(list(ROUNDABOUT_EXITS), p=[0.36, 0.24, 0.34, 0.06]))
+    exit_node = str(rng.choice(list(ROUNDABOUT_EXITS), p=[0.32, 0.2, 0.38, 0.1]))
     npc_speed = (float(rng.uniform(6.5, 8.0)), float(rng.uniform(8.5, 11.0)))
     exits = list(ROUNDABOUT_EXITS)
     ring = [("se", "ex"), ("ex", "ee"), ("ee", "nx"), ("nx", "ne"), ("ne", "wx"), ("wx", "we"), ("we", "sx"), ("sx", "se")]

@@ -1,0 +1,48 @@
+"""``echop ablate``: train and evaluate a list of configurations with the same budget and seed, and write
+one comparison table (``ablations.md`` + ``ablations.json``): CFC on/off, N_s 8/16, and the
+λ_futbev / λ_curbev grid of the paper's "Ablation for the loss weight" table."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .config import load
+from .evaluate import evaluate
+from .train import train
+
+ABLATIONS: dict[str, list[str]] = {
+    "EchoP (CFC)": [],
+    "SSR (no CFC, λ_futbev=1.0)": ["model.cfc=false", "model.loss.futbev=1.0"],
+    "N_s=8": ["model.num_tokens=8"],
+    "N_s=16": ["model.num_tokens=16"],
+    "λ=(0.1, 0.5)": ["model.loss.futbev=0.1", "model.loss.curbev=0.5"],
+    "λ=(0.5, 0.5)": ["model.loss.futbev=0.5", "model.loss.curbev=0.5"],
+    "λ=(0.1, 0.8)": ["model.loss.futbev=0.1", "model.loss.curbev=0.8"],
+    "λ=(0.5, 0.1)": ["model.loss.futbev=0.5", "model.loss.curbev=0.1"],
+}
+
+
+def ablate(preset: str, out_dir: str, overrides: list[str], only: list[str] | None = None, log=print) -> dict:
+    out = Path(out_dir)
+    names = only or list(ABLATIONS)
+    unknown = [n for n in names if n not in ABLATIONS]
+    if unknown:
+        raise ValueError(f"unknown ablation(s) {unknown}; choose from {list(ABLATIONS)}")
+    results = {}
+    for i, name in enumerate(names):
+        run = out / f"run{i}"
+        cfg = load(preset, None, [*overrides, *ABLATIONS[name], f"run_dir={run}"])
+        summary = train(cfg, log=log)
+        results[name] = evaluate(summary["last_checkpoint"], cfg.val_infos, str(run / "eval"), log=lambda *_: None)
+    lines = ["| configuration | L2 avg UniAD (m) | CR avg UniAD (%) | L2 avg VAD (m) | CR avg VAD (%) | L_curbev |",
+             "|---|---|---|---|---|---|"]
+    for name, m in results.items():
+        u, v = m["model"]["uniad"], m["model"]["vad"]
+        lines.append(f"| {name} | {u['L2']['avg']:.3f} | {u['CR']['avg']:.2f} | {v['L2']['avg']:.3f} | {v['CR']['avg']:.2f} "
+                     f"| {m['L_curbev']:.4f} |")
+    table = "\n".join(lines)
+    (out / "ablations.md").write_text(table + "\n")
+    (out / "ablations.json").write_text(json.dumps(results, indent=1))
+    log(table)
+    return results
