@@ -27,21 +27,30 @@ def _init_offsets(linear: nn.Linear, heads: int, groups: int, points: int) -> No
         linear.bias.copy_(grid.flatten())
 
 
-class TemporalSelfAttention(nn.Module):
-    """Deformable self-attention over a 2-frame queue [prev BEV, current queries], averaged over the queue."""
+class DeformableProjections(nn.Module):
+    """The learned parts of a deformable attention: sampling offsets and weights for ``groups`` x heads x
+    points (predicted from a ``query_dim`` query), value and output projections; mmcv's initialisation."""
 
-    def __init__(self, dim: int, heads: int, points: int, dropout: float, shift_both: bool = True):
+    def __init__(self, query_dim: int, dim: int, heads: int, groups: int, points: int, dropout: float):
         super().__init__()
-        self.heads, self.points, self.shift_both = heads, points, shift_both
-        self.offsets = nn.Linear(2 * dim, 2 * heads * points * 2)  # queue(2) x heads x points x (x, y)
-        self.weights = nn.Linear(2 * dim, 2 * heads * points)
+        self.heads, self.points = heads, points
+        self.offsets = nn.Linear(query_dim, groups * heads * points * 2)
+        self.weights = nn.Linear(query_dim, groups * heads * points)
         self.value_proj = nn.Linear(dim, dim)
         self.output_proj = nn.Linear(dim, dim)
         self.dropout = nn.Dropout(dropout)
-        _init_offsets(self.offsets, heads, 2, points)
+        _init_offsets(self.offsets, heads, groups, points)
         nn.init.zeros_(self.weights.weight), nn.init.zeros_(self.weights.bias)
         for lin in (self.value_proj, self.output_proj):
             nn.init.xavier_uniform_(lin.weight), nn.init.zeros_(lin.bias)
+
+
+class TemporalSelfAttention(DeformableProjections):
+    """Deformable self-attention over a 2-frame queue [prev BEV, current queries], averaged over the queue."""
+
+    def __init__(self, dim: int, heads: int, points: int, dropout: float, shift_both: bool = True):
+        super().__init__(2 * dim, dim, heads, 2, points, dropout)  # offsets per queue frame(2) x heads x points
+        self.shift_both = shift_both
 
     def forward(self, query: torch.Tensor, pos: torch.Tensor, prev_bev: torch.Tensor | None, ref: torch.Tensor,
                 shift: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
@@ -65,23 +74,14 @@ class TemporalSelfAttention(nn.Module):
         return query + self.dropout(self.output_proj(out))
 
 
-class SpatialCrossAttention(nn.Module):
+class SpatialCrossAttention(DeformableProjections):
     """Pillar queries attend into every camera that sees them (BEVFormer's MSDeformAttn3D)."""
 
     def __init__(self, dim: int, heads: int, points: int, num_z: int, dropout: float, select_visible: bool = True):
-        super().__init__()
         if points % num_z:
             raise ValueError(f"SCA points ({points}) must be a multiple of the pillar heights ({num_z})")
-        self.heads, self.points, self.num_z, self.select_visible = heads, points, num_z, select_visible
-        self.offsets = nn.Linear(dim, heads * points * 2)
-        self.weights = nn.Linear(dim, heads * points)
-        self.value_proj = nn.Linear(dim, dim)
-        self.output_proj = nn.Linear(dim, dim)
-        self.dropout = nn.Dropout(dropout)
-        _init_offsets(self.offsets, heads, 1, points)
-        nn.init.zeros_(self.weights.weight), nn.init.zeros_(self.weights.bias)
-        for lin in (self.value_proj, self.output_proj):
-            nn.init.xavier_uniform_(lin.weight), nn.init.zeros_(lin.bias)
+        super().__init__(dim, dim, heads, 1, points, dropout)
+        self.num_z, self.select_visible = num_z, select_visible
 
     def forward(self, query: torch.Tensor, feats: torch.Tensor, ref_cam: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
         """query [B, HW, C]; feats [B, N, C, Hf, Wf]; ref_cam [B, N, HW, Z, 2] normalised image points;
