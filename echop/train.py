@@ -1,7 +1,7 @@
 """``echop train``: AdamW, warm-up + per-epoch cosine, gradient clipping, EMA, checkpoints with exact
 resume, non-finite-loss handling, TensorBoard, DDP through ``torchrun`` (gloo on CPU, NCCL on GPU).
 
-Run directory: ``config.json``, ``tb/`` (TensorBoard), ``train.log``, ``checkpoints/step_XXXXXXX.pt``
+Run directory: ``config.json``, ``tb/`` (TensorBoard events), ``checkpoints/step_NNNNNNN.pt``
 (the last ``keep_last``) and ``checkpoints/best.pt``. "Best" is the lowest epoch-mean training
 trajectory loss until the evaluation command provides a validation metric.
 """
