@@ -128,6 +128,20 @@ def _ablate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _viz(args: argparse.Namespace) -> int:
+    from .data.infos import InfoError
+    from .train import CheckpointError
+    from .viz import visualize
+
+    try:
+        paths = visualize(args.checkpoint, args.data, args.out, [int(s) for s in args.samples.split(",")], args.second)
+    except (InfoError, CheckpointError, ValueError) as e:
+        print(f"echop viz: error: {e}", file=sys.stderr)
+        return 2
+    print("\n".join(str(p) for p in paths))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="echop", description="Echo Planning for Autonomous Driving")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -183,6 +197,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--only", help="';'-separated subset of the ablation names")
     p.add_argument("overrides", nargs="*", help="key=value applied to every run (train_infos=..., val_infos=..., max_steps=...)")
     p.set_defaults(func=_ablate)
+
+    p = sub.add_parser("viz", help="BEV figures (paper Fig. 3 style) and camera mosaics with the planned trajectory")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", required=True, help="info pickle from `echop prepare` (real nuScenes or synthetic)")
+    p.add_argument("--samples", default="0", help="comma-separated info indices")
+    p.add_argument("--second", help="a second checkpoint drawn beside the first (e.g. the SSR baseline)")
+    p.add_argument("--out", default="runs/viz")
+    p.set_defaults(func=_viz)
     return parser
 
 
