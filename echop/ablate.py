@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 from .config import load
+from .errors import InputError
 from .evaluate import evaluate
 from .train import train
 
@@ -28,7 +29,7 @@ def ablate(preset: str, out_dir: str, overrides: list[str], only: list[str] | No
     names = only or list(ABLATIONS)
     unknown = [n for n in names if n not in ABLATIONS]
     if unknown:
-        raise ValueError(f"unknown ablation(s) {unknown}; choose from {list(ABLATIONS)}")
+        raise InputError(f"unknown ablation(s) {unknown}; choose from {list(ABLATIONS)}")
     results = {}
     for i, name in enumerate(names):
         run = out / f"run{i}"

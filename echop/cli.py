@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from .errors import EchopError, InputError
+
 
 def _image_size(text: str) -> tuple[int, int]:
     try:
@@ -18,19 +20,15 @@ def _image_size(text: str) -> tuple[int, int]:
 def _synth(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from .synth.generate import SynthConfig, SynthError, generate
+    from .synth.generate import SynthConfig, generate
 
     cfg = SynthConfig(out=args.out, scenes=args.scenes, seed=args.seed, keyframes=args.keyframes,
                       width=args.image_size[0], height=args.image_size[1],
                       families=tuple(f.strip() for f in args.families.split(",") if f.strip()),
                       version=args.version, workers=args.workers, overwrite=args.overwrite)
-    try:
-        bar = tqdm(total=cfg.scenes, unit="scene", desc="echop synth")
-        summary = generate(cfg, progress=lambda s: (bar.update(1), bar.set_postfix_str(f"{s['name']} {s['family']}")))
-        bar.close()
-    except SynthError as e:
-        print(f"echop synth: error: {e}", file=sys.stderr)
-        return 2
+    bar = tqdm(total=cfg.scenes, unit="scene", desc="echop synth")
+    summary = generate(cfg, progress=lambda s: (bar.update(1), bar.set_postfix_str(f"{s['name']} {s['family']}")))
+    bar.close()
     n_kf = cfg.scenes * cfg.keyframes
     fams = {f: sum(s["family"] == f for s in summary["scenes"]) for f in cfg.families}
     print(json.dumps({"dataroot": args.out, "version": cfg.version, "scenes": cfg.scenes, "keyframes": n_kf,
@@ -40,15 +38,10 @@ def _synth(args: argparse.Namespace) -> int:
 
 
 def _prepare(args: argparse.Namespace) -> int:
-    from .data.infos import InfoError
     from .data.prepare import prepare
 
-    try:
-        prepare(args.dataroot, args.version, args.out, tuple(s for s in args.splits.split(",") if s),
-                args.can_bus, not args.no_map)
-    except InfoError as e:
-        print(f"echop prepare: error: {e}", file=sys.stderr)
-        return 2
+    prepare(args.dataroot, args.version, args.out, tuple(s for s in args.splits.split(",") if s), args.can_bus,
+            not args.no_map)
     return 0
 
 
@@ -58,11 +51,9 @@ def _info(args: argparse.Namespace) -> int:
     from .model.echop import PRESETS, EchoP
 
     if args.config not in PRESETS:
-        print(f"echop info: error: unknown config {args.config!r}; choose from {', '.join(PRESETS)}", file=sys.stderr)
-        return 2
+        raise InputError(f"unknown config {args.config!r}; choose from {', '.join(PRESETS)}")
     cfg = PRESETS[args.config]()
-    model = EchoP(cfg)
-    print(json.dumps({"config": args.config, **model.parameter_counts(), "model": asdict(cfg)}, indent=1))
+    print(json.dumps({"config": args.config, **EchoP(cfg).parameter_counts(), "model": asdict(cfg)}, indent=1))
     return 0
 
 
@@ -74,10 +65,12 @@ def _score(args: argparse.Namespace) -> int:
     try:
         with np.load(args.predictions, allow_pickle=False) as f:
             data = {k: f[k] for k in f.files}
-        result = score(data)
     except (OSError, ValueError) as e:
-        print(f"echop score: error: {args.predictions}: {e}", file=sys.stderr)
-        return 2
+        raise InputError(f"cannot read {args.predictions} as .npz ({e})") from None
+    try:
+        result = score(data)
+    except InputError as e:
+        raise InputError(f"{args.predictions}: {e}") from None
     print(markdown_table({args.predictions: result}))
     print(f"{result['num_samples']} valid samples")
     if args.json:
@@ -88,56 +81,32 @@ def _score(args: argparse.Namespace) -> int:
 
 def _train(args: argparse.Namespace) -> int:
     from .config import load
-    from .data.infos import InfoError
-    from .train import CheckpointError, NonFiniteLoss, train
+    from .train import train
 
-    try:
-        cfg = load(args.preset, args.config, args.overrides)
-        summary = train(cfg, resume=args.resume)
-    except (KeyError, ValueError, InfoError, CheckpointError, NonFiniteLoss) as e:
-        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
-        print(f"echop train: error: {msg}", file=sys.stderr)
-        return 2
+    summary = train(load(args.preset, args.config, args.overrides), resume=args.resume)
     print(json.dumps({"steps": summary["steps"], "last_checkpoint": summary["last_checkpoint"],
                       "skipped_samples": len(summary["skipped"])}))
     return 0
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from .data.infos import InfoError
     from .evaluate import evaluate
-    from .train import CheckpointError
 
-    try:
-        evaluate(args.checkpoint, args.infos, args.out, args.weights, args.max_samples)
-    except (InfoError, CheckpointError, ValueError) as e:
-        print(f"echop eval: error: {e}", file=sys.stderr)
-        return 2
+    evaluate(args.checkpoint, args.infos, args.out, args.weights, args.max_samples)
     return 0
 
 
 def _ablate(args: argparse.Namespace) -> int:
     from .ablate import ablate
-    from .data.infos import InfoError
 
-    try:
-        ablate(args.preset, args.out, args.overrides, [s for s in args.only.split(";") if s] if args.only else None)
-    except (KeyError, ValueError, InfoError) as e:
-        print(f"echop ablate: error: {e.args[0] if isinstance(e, KeyError) else e}", file=sys.stderr)
-        return 2
+    ablate(args.preset, args.out, args.overrides, [s for s in args.only.split(";") if s] if args.only else None)
     return 0
 
 
 def _viz(args: argparse.Namespace) -> int:
-    from .data.infos import InfoError
-    from .train import CheckpointError
     from .viz import visualize
 
-    try:
-        paths = visualize(args.checkpoint, args.data, args.out, [int(s) for s in args.samples.split(",")], args.second)
-    except (InfoError, CheckpointError, ValueError) as e:
-        print(f"echop viz: error: {e}", file=sys.stderr)
-        return 2
+    paths = visualize(args.checkpoint, args.data, args.out, [int(s) for s in args.samples.split(",")], args.second)
     print("\n".join(str(p) for p in paths))
     return 0
 
@@ -210,7 +179,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except EchopError as e:  # the user's input: a message, not a traceback
+        print(f"echop {args.command}: error: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ from pathlib import Path
 import yaml
 
 from .data.dataset import DataConfig
+from .errors import ConfigError
 from .model.backbone import BackboneConfig
 from .model.echop import LossWeights, ModelConfig, paper, tiny
 
@@ -59,7 +60,7 @@ def preset(name: str) -> TrainConfig:
         model = tiny()
         return TrainConfig(model=model, data=DataConfig(image_size=model.image_size), workers=0, amp="none",
                            optim=OptimConfig(lr=2e-4, warmup_iters=10, epochs=2))
-    raise ValueError(f"unknown preset {name!r}; choose from paper, tiny")
+    raise ConfigError(f"unknown preset {name!r}; choose from paper, tiny")
 
 
 NESTED = {"model": ModelConfig, "data": DataConfig, "optim": OptimConfig, "backbone": BackboneConfig, "loss": LossWeights}
@@ -72,11 +73,11 @@ def apply(cfg, updates: dict, prefix: str = ""):
     for key, value in updates.items():
         path = f"{prefix}{key}"
         if key not in fields:
-            raise KeyError(f"unknown config key {path!r}; valid keys here: {', '.join(sorted(fields))}")
+            raise ConfigError(f"unknown config key {path!r}; valid keys here: {', '.join(sorted(fields))}")
         current = getattr(cfg, key)
         if dataclasses.is_dataclass(current):
             if not isinstance(value, dict):
-                raise KeyError(f"config key {path!r} is a section; set its fields, e.g. {path}.<field>=...")
+                raise ConfigError(f"config key {path!r} is a section; set its fields, e.g. {path}.<field>=...")
             changes[key] = apply(current, value, f"{path}.")
         else:
             changes[key] = _coerce(path, current, value)
@@ -97,7 +98,7 @@ def _coerce(path: str, current, value):
         if isinstance(current, str) and not isinstance(value, str):
             return str(value)
     except (TypeError, ValueError):
-        raise KeyError(f"config key {path!r} expects a {type(current).__name__}, got {value!r}") from None
+        raise ConfigError(f"config key {path!r} expects a {type(current).__name__}, got {value!r}") from None
     return value
 
 
@@ -106,7 +107,7 @@ def parse_overrides(items: list[str]) -> dict:
     out: dict = {}
     for item in items:
         if "=" not in item:
-            raise KeyError(f"override {item!r} must look like key=value")
+            raise ConfigError(f"override {item!r} must look like key=value")
         key, raw = item.split("=", 1)
         node = out
         parts = key.strip().split(".")
@@ -121,7 +122,7 @@ def load(preset_name: str, yaml_file: str | None = None, overrides: list[str] | 
     if yaml_file:
         data = yaml.safe_load(Path(yaml_file).read_text()) or {}
         if not isinstance(data, dict):
-            raise KeyError(f"{yaml_file} must hold a mapping of config keys")
+            raise ConfigError(f"{yaml_file} must hold a mapping of config keys")
         cfg = apply(cfg, data)
     return apply(cfg, parse_overrides(overrides or []))
 

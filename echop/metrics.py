@@ -21,6 +21,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .errors import InputError
+
 STEPS = 6
 HORIZONS = {"1s": 2, "2s": 4, "3s": 6}  # number of 0.5 s steps
 GRID, RES, BX = 200, 0.5, -49.75
@@ -40,21 +42,21 @@ def validate(data: dict) -> dict[str, np.ndarray]:
     """Check keys, shapes and finiteness; raise ``ValueError`` naming the offending key."""
     missing = [k for k in SHAPES if k not in data]
     if missing:
-        raise ValueError(f"missing key(s) {', '.join(missing)}; expected {', '.join(SHAPES)}")
+        raise InputError(f"missing key(s) {', '.join(missing)}; expected {', '.join(SHAPES)}")
     out = {k: np.asarray(data[k]) for k in SHAPES}
     dims: dict[str, int] = {}
     for key, shape in SHAPES.items():
         arr = out[key]
         if arr.ndim != len(shape):
-            raise ValueError(f"{key} has shape {arr.shape}; expected {shape}")
+            raise InputError(f"{key} has shape {arr.shape}; expected {shape}")
         for size, want in zip(arr.shape, shape):
             if isinstance(want, str):
                 if dims.setdefault(want, size) != size:
-                    raise ValueError(f"{key} has shape {arr.shape}: {want} = {size} disagrees with {dims[want]} elsewhere")
+                    raise InputError(f"{key} has shape {arr.shape}: {want} = {size} disagrees with {dims[want]} elsewhere")
             elif size != want:
-                raise ValueError(f"{key} has shape {arr.shape}; expected {shape}")
+                raise InputError(f"{key} has shape {arr.shape}; expected {shape}")
         if key != "agent_category" and not np.isfinite(arr.astype(np.float64)).all():
-            raise ValueError(f"{key} contains NaN or inf values")
+            raise InputError(f"{key} contains NaN or inf values")
     return out
 
 

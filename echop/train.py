@@ -23,17 +23,18 @@ from torch.utils.data import DataLoader, DistributedSampler, Sampler
 
 from . import __version__
 from .config import TrainConfig, from_dict
+from .errors import EchopError, InputError
 from .data.dataset import PlanningDataset, SkippedSamples, collate
 from .data.infos import load_infos
 from .model.echop import EchoP
 from .model.ego_mlp import EgoStatusMLP
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(EchopError, RuntimeError):
     """A truncated, corrupt or mismatched checkpoint; the message names the file."""
 
 
-class NonFiniteLoss(RuntimeError):
+class NonFiniteLoss(EchopError, RuntimeError):
     pass
 
 
@@ -99,7 +100,7 @@ def build_model(cfg: TrainConfig) -> nn.Module:
         return EchoP(cfg.model)
     if cfg.planner == "ego_mlp":
         return EgoStatusMLP()
-    raise ValueError(f"planner must be 'echop' or 'ego_mlp', got {cfg.planner!r}")
+    raise InputError(f"planner must be 'echop' or 'ego_mlp', got {cfg.planner!r}")
 
 
 def param_groups(model: nn.Module, cfg: TrainConfig) -> list[dict]:

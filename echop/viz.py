@@ -18,6 +18,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .data.dataset import lidar2img  # noqa: E402
+from .errors import InputError  # noqa: E402
 from .data.infos import CAMERAS, EGO_LENGTH, EGO_WIDTH, PC_RANGE  # noqa: E402
 from .labels import COMMANDS  # noqa: E402
 
@@ -108,7 +109,7 @@ def visualize(checkpoint: str, infos_path: str, out_dir: str, samples: list[int]
     written = []
     for i in samples:
         if not 0 <= i < len(infos):
-            raise ValueError(f"sample index {i} out of range (0..{len(infos) - 1})")
+            raise InputError(f"sample index {i} out of range (0..{len(infos) - 1})")
         with torch.no_grad():
             plans = [m(collate([ds[i]]))["traj"][0].cumsum(0).numpy() for m, ds in models]
         bev_figure(infos[i], plans[0], out / f"bev_{i:05d}.png", second=plans[1] if len(plans) > 1 else None)

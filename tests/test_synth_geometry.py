@@ -50,7 +50,8 @@ def test_boxes_miss_when_shifted(nusc):
             mask = np.zeros(img.shape[:2], np.uint8)
             cv2.fillConvexPoly(mask, cv2.convexHull(np.round(c).astype(np.int32)), 1)
             out.append(float(img[mask > 0].std(axis=0).mean()))
-    assert hits and np.median(hits) > np.median(misses or [0.0])
+    assert hits and misses, "need boxes that can be shifted onto empty road inside the image"
+    assert np.median(hits) > np.median(misses)
 
 
 def test_ego_and_boxes_on_drivable_area(nusc, tiny_dataset):

@@ -39,6 +39,7 @@ from PIL import Image, UnidentifiedImageError
 from pyquaternion import Quaternion
 from torch.utils.data import Dataset
 
+from ..errors import EchopError
 from .infos import CAMERAS
 
 IMAGENET_MEAN = (123.675, 116.28, 103.53)  # RGB
@@ -87,7 +88,7 @@ class DataConfig:
             raise ValueError(f"data.on_corrupt must be 'fail' or 'skip', got {self.on_corrupt!r}")
 
 
-class CorruptSample(RuntimeError):
+class CorruptSample(EchopError, RuntimeError):
     """An image of a sample could not be read; names the sample token and the file."""
 
     def __init__(self, token: str, path: str, reason: str):

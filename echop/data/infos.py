@@ -20,6 +20,7 @@ import numpy as np
 from pyquaternion import Quaternion
 
 from .. import __version__
+from ..errors import InputError
 from ..labels import FUTURE_STEPS, vad_command
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
@@ -38,7 +39,7 @@ NAME_MAPPING = {
 }
 
 
-class InfoError(ValueError):
+class InfoError(InputError):
     """Bad dataset input; the message names the file or field and says what to do."""
 
 

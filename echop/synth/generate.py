@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
+from ..errors import InputError
 from .mapexport import layout, map_records, write_maps
 from .scenarios import FAMILIES, LOCATIONS, build_world
 from .simulate import simulate
@@ -39,7 +40,7 @@ MAX_ATTEMPTS = 8  # re-simulations allowed per scene when the expert crashes
 SCENE_TAIL = 1.2  # [s] simulated after the last keyframe (camera offsets, CAN bus)
 
 
-class SynthError(ValueError):
+class SynthError(InputError):
     """A bad argument to ``echop synth``; the message says what to change."""
 
 
