@@ -20,12 +20,13 @@ def _image_size(text: str) -> tuple[int, int]:
 def _synth(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from .synth.generate import SynthConfig, generate
+    from .synth.generate import SynthConfig, generate, validate
 
     cfg = SynthConfig(out=args.out, scenes=args.scenes, seed=args.seed, keyframes=args.keyframes,
                       width=args.image_size[0], height=args.image_size[1],
                       families=tuple(f.strip() for f in args.families.split(",") if f.strip()),
                       version=args.version, workers=args.workers, overwrite=args.overwrite)
+    validate(cfg)  # before the progress bar, so a bad argument prints only its message
     bar = tqdm(total=cfg.scenes, unit="scene", desc="echop synth")
     summary = generate(cfg, progress=lambda s: (bar.update(1), bar.set_postfix_str(f"{s['name']} {s['family']}")))
     bar.close()
