@@ -152,7 +152,9 @@ def generate(cfg: SynthConfig, progress=None) -> dict:
             tables.setdefault(k, [])
         stats = []
         if cfg.workers > 1 and len(jobs) > 1:
-            with mp.get_context("fork").Pool(min(cfg.workers, len(jobs))) as pool:
+            # spawn, not fork: the caller may already run torch's OpenMP threads (echop demo, the tests),
+            # whose locks a forked child can inherit held, and then hang.
+            with mp.get_context("spawn").Pool(min(cfg.workers, len(jobs))) as pool:
                 results = pool.imap(_run_scene, jobs)
                 for rec in results:
                     _merge(tables, rec, stats, progress)
