@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import pickle
 import shutil
 
@@ -201,6 +202,15 @@ def test_bad_dataroots_versions_and_info_files(tiny_dataset, infos, tmp_path):
     prepare(str(copy), summary["version"], str(tmp_path / "stale_{split}.pkl"), ("train",), log=messages.append)
     assert any("rebuilding" in m for m in messages)
     assert load_infos(stale, str(copy))[1]["dataroot"] == str(copy.resolve())
+    # Same dataroot, regenerated dataset (here: sample.json rewritten): the cache is rebuilt, not reused.
+    messages = []
+    prepare(str(copy), summary["version"], str(tmp_path / "stale_{split}.pkl"), ("train",), log=messages.append)
+    assert any("up to date" in m for m in messages)
+    sample_json = copy / summary["version"] / "sample.json"
+    sample_json.write_text(json.dumps(json.loads(sample_json.read_text()), indent=2))
+    messages = []
+    prepare(str(copy), summary["version"], str(tmp_path / "stale_{split}.pkl"), ("train",), log=messages.append)
+    assert any("rebuilding" in m for m in messages)
     # Without the generator's split file, the official-split rule applies: a scene outside the train list is val.
     (copy / "echop_synth.json").unlink()
     from nuscenes.nuscenes import NuScenes

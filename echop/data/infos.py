@@ -11,6 +11,7 @@ other code or from another dataroot is never silently reused.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import pickle
@@ -374,9 +375,18 @@ REQUIRED_KEYS = ("token", "scene_token", "timestamp", "cams", "can_bus", "gt_ego
                  "ego2global_rotation")
 
 
+def tables_digest(dataroot: str | Path, version: str) -> str:
+    """SHA-1 of the dataset's scene, sample and ego_pose tables: changes whenever the dataset is regenerated."""
+    h = hashlib.sha1()
+    for table in ("scene", "sample", "ego_pose"):
+        h.update((Path(dataroot) / version / f"{table}.json").read_bytes())
+    return h.hexdigest()
+
+
 def metadata(nusc, split: str, n: int) -> dict:
     return {"version": nusc.version, "source": "echop", "info_format": INFO_FORMAT, "code_version": __version__,
-            "dataroot": str(Path(nusc.dataroot).resolve()), "split": split, "num_infos": n}
+            "dataroot": str(Path(nusc.dataroot).resolve()), "split": split, "num_infos": n,
+            "tables_digest": tables_digest(nusc.dataroot, nusc.version)}
 
 
 def save_infos(path: Path, infos: list[dict], meta: dict) -> None:

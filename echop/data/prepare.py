@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from .infos import InfoError, build_infos, load_infos, metadata, save_infos, scene_splits
+from .infos import InfoError, build_infos, load_infos, metadata, save_infos, scene_splits, tables_digest
 
 
 def split_path(out: str, split: str, n_splits: int) -> Path:
@@ -65,11 +65,12 @@ def prepare(dataroot: str, version: str, out: str, splits: tuple[str, ...] = ("t
         if path.exists():
             try:
                 _, meta = load_infos(path, dataroot)
-                if meta.get("source") == "echop" and meta.get("version") == version and meta.get("split") == split:
+                if (meta.get("source") == "echop" and meta.get("version") == version and meta.get("split") == split
+                        and meta.get("tables_digest") == tables_digest(dataroot, version)):
                     log(f"{path}: up to date ({meta['num_infos']} samples), reused")
                     written[split] = path
                     continue
-                log(f"{path}: built for another version or split, rebuilding")
+                log(f"{path}: built for another version, split or state of the dataset, rebuilding")
             except InfoError as e:
                 log(f"{path}: {e}; rebuilding")
         infos = build_infos(nusc, scenes[split], can, with_map, progress)
