@@ -4,6 +4,7 @@ BEV (current LiDAR frame, x right, y forward): map vectors from the dataset's ma
 other agents as red boxes, the GT trajectory (black, dashed), the planned one (blue) and optionally a
 second model's (orange), and the command. Camera mosaic: the six images with the planned waypoints
 projected onto the ground (z = ground height in the LiDAR frame) with each camera's ``lidar2img``.
+Scene animation: a GIF at 2 Hz of the BEV figure beside CAM_FRONT, keyframe by keyframe.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import numpy as np  # noqa: E402
 
 from .data.dataset import lidar2img  # noqa: E402
 from .errors import InputError  # noqa: E402
-from .data.infos import CAMERAS, EGO_LENGTH, EGO_WIDTH, PC_RANGE  # noqa: E402
+from .data.infos import EGO_LENGTH, EGO_WIDTH, PC_RANGE  # noqa: E402
 from .labels import COMMANDS  # noqa: E402
 
 TRAJ_BGR = (255, 0, 255)  # magenta: not used by the synthetic world's palette for roads
@@ -32,9 +33,9 @@ def _box(x, y, w, l, yaw):
     return pts @ np.array([[c, s], [-s, c]]) + (x, y)
 
 
-def bev_figure(info: dict, plan: np.ndarray, path: str | Path, second: np.ndarray | None = None,
+def bev_figure(info: dict, plan: np.ndarray, path, second: np.ndarray | None = None,
                labels: tuple[str, str] = ("EchoP", "SSR")) -> None:
-    """``plan`` / ``second``: cumulative positions [6, 2] in the LiDAR frame."""
+    """``plan`` / ``second``: cumulative positions [6, 2] in the LiDAR frame; ``path``: a file name or a binary file."""
     fig, ax = plt.subplots(figsize=(4, 7), dpi=100)
     for vec in info.get("map_vectors", []):
         ax.plot(vec["pts"][:, 0], vec["pts"][:, 1], color=MAP_COLOURS.get(vec["cls_name"], "grey"), lw=1)
@@ -52,7 +53,7 @@ def bev_figure(info: dict, plan: np.ndarray, path: str | Path, second: np.ndarra
     ax.set_title(f"command: {COMMANDS[int(np.argmax(info['gt_ego_fut_cmd']))]}")
     ax.legend(loc="lower right", fontsize=7)
     fig.tight_layout()
-    fig.savefig(path)
+    fig.savefig(path, format="png")
     plt.close(fig)
 
 
@@ -65,6 +66,25 @@ def project_plan(info: dict, plan: np.ndarray, camera: str) -> tuple[np.ndarray,
     return uvw[:, :2] / np.maximum(uvw[:, 2:3], 1e-6), front
 
 
+def draw_plan(img: np.ndarray, info: dict, plan: np.ndarray, camera: str) -> np.ndarray:
+    """Draw the plan into ``img`` (BGR, the camera's full-size image) in place; returns the waypoint pixels drawn."""
+    uv, front = project_plan(info, plan, camera)
+    pts = np.round(uv[front]).astype(np.int32)
+    inside = pts[(pts[:, 0] >= 0) & (pts[:, 0] < img.shape[1]) & (pts[:, 1] >= 0) & (pts[:, 1] < img.shape[0])]
+    if len(pts) > 1:
+        cv2.polylines(img, [pts], False, TRAJ_BGR, 2)
+    for p in inside:
+        cv2.circle(img, tuple(int(v) for v in p), 3, TRAJ_BGR, -1)
+    return inside
+
+
+def read_image(path: str) -> np.ndarray:
+    img = cv2.imread(path)
+    if img is None:
+        raise InputError(f"image {path} is missing or unreadable; check the dataroot the infos were built from")
+    return img
+
+
 def camera_mosaic(info: dict, plan: np.ndarray, path: str | Path) -> dict[str, np.ndarray]:
     """Six images (2 x 3, nuScenes layout) with the plan drawn; returns the drawn pixels per camera."""
     layout = [["CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"], ["CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"]]
@@ -72,47 +92,136 @@ def camera_mosaic(info: dict, plan: np.ndarray, path: str | Path) -> dict[str, n
     for row in layout:
         imgs = []
         for cam in row:
-            img = cv2.imread(info["cams"][cam]["data_path"])
-            uv, front = project_plan(info, plan, cam)
-            pts = np.round(uv[front]).astype(np.int32)
-            inside = pts[(pts[:, 0] >= 0) & (pts[:, 0] < img.shape[1]) & (pts[:, 1] >= 0) & (pts[:, 1] < img.shape[0])]
-            if len(pts) > 1:
-                cv2.polylines(img, [pts], False, TRAJ_BGR, 2)
-            for p in inside:
-                cv2.circle(img, tuple(int(v) for v in p), 3, TRAJ_BGR, -1)
-            drawn[cam] = inside
+            img = read_image(info["cams"][cam]["data_path"])
+            drawn[cam] = draw_plan(img, info, plan, cam)
             imgs.append(img)
         rows.append(np.concatenate(imgs, axis=1))
     cv2.imwrite(str(path), np.concatenate(rows, axis=0))
     return drawn
 
 
-def visualize(checkpoint: str, infos_path: str, out_dir: str, samples: list[int], second: str | None = None) -> list[Path]:
-    """Plan with one (or two) checkpoints on the chosen samples and write their BEV figure and camera mosaic."""
-    import torch
-
-    from .config import from_dict
-    from .data.dataset import PlanningDataset, collate
+def load_infos_for(data: str, out: Path, version: str | None = None) -> list[dict]:
+    """Infos from an info pickle, or from a nuScenes dataroot (its val split, built once into ``out``)."""
     from .data.infos import load_infos
-    from .train import build_model, load_checkpoint
+    from .data.prepare import prepare
 
-    infos, _ = load_infos(infos_path)
-    models = []
-    for ckpt in [checkpoint] + ([second] if second else []):
-        state = load_checkpoint(ckpt)
-        cfg = from_dict(state["config"])
-        model = build_model(cfg)
-        model.load_state_dict(state["ema"])
-        models.append((model.eval(), PlanningDataset(infos, cfg.data, train=False)))
+    root = Path(data)
+    if not root.is_dir():
+        return load_infos(root)[0]
+    if version is None:
+        found = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("v1.0-"))
+        if len(found) != 1:
+            raise InputError(f"dataroot {root} holds {len(found)} v1.0-* table folders ({', '.join(found) or 'none'}); "
+                             f"pass --version")
+        version = found[0]
+    split = "mini_val" if version == "v1.0-mini" else "val"
+    path = prepare(str(root), version, str(out / "infos_{split}.pkl"), splits=(split,))[split]
+    return load_infos(path, str(root))[0]
+
+
+class Planners:
+    """One or two checkpoints (EMA weights) planning on the samples of ``infos``: cumulative positions [6, 2]."""
+
+    def __init__(self, checkpoints: list[str], infos: list[dict]):
+        from .config import from_dict
+        from .data.dataset import PlanningDataset
+        from .train import build_model, load_checkpoint
+
+        self.models = []
+        for ckpt in checkpoints:
+            state = load_checkpoint(ckpt)
+            cfg = from_dict(state["config"])
+            model = build_model(cfg)
+            model.load_state_dict(state["ema"])
+            self.models.append((model.eval(), PlanningDataset(infos, cfg.data, train=False)))
+
+    def __call__(self, i: int) -> list[np.ndarray]:
+        import torch
+
+        from .data.dataset import collate
+
+        with torch.no_grad():
+            return [m(collate([ds[i]]))["traj"][0].cumsum(0).numpy() for m, ds in self.models]
+
+
+def scene_animation(infos: list[dict], planners: Planners, scene: int, path: str | Path) -> Path:
+    """A GIF at the keyframe rate (2 Hz) of one scene: the BEV figure beside CAM_FRONT with the plan drawn."""
+    import io
+
+    from PIL import Image
+    from tqdm import tqdm
+
+    scenes = list(dict.fromkeys(i["scene_token"] for i in infos))
+    if not 0 <= scene < len(scenes):
+        raise InputError(f"scene index {scene} out of range (0..{len(scenes) - 1})")
+    frames = []
+    for i in tqdm([k for k, info in enumerate(infos) if info["scene_token"] == scenes[scene]], desc="animation"):
+        plans = planners(i)
+        buf = io.BytesIO()
+        bev_figure(infos[i], plans[0], buf, second=plans[1] if len(plans) > 1 else None)
+        bev = cv2.imdecode(np.frombuffer(buf.getvalue(), np.uint8), cv2.IMREAD_COLOR)
+        cam = read_image(infos[i]["cams"]["CAM_FRONT"]["data_path"])
+        draw_plan(cam, infos[i], plans[0], "CAM_FRONT")
+        cam = cv2.resize(cam, (round(cam.shape[1] * bev.shape[0] / cam.shape[0]), bev.shape[0]))
+        frames.append(Image.fromarray(cv2.cvtColor(np.concatenate([bev, cam], axis=1), cv2.COLOR_BGR2RGB)))
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=500, loop=0, optimize=True)
+    return Path(path)
+
+
+def visualize(checkpoint: str, data: str, out_dir: str, samples: list[int], second: str | None = None,
+              scene: int | None = None, version: str | None = None) -> list[Path]:
+    """Plan with one (or two) checkpoints on the chosen samples and write their BEV figure and camera mosaic;
+    with ``scene``, also a GIF of that scene. ``data``: an info pickle or a nuScenes dataroot."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    infos = load_infos_for(data, out, version)
+    bad = [i for i in samples if not 0 <= i < len(infos)]
+    if bad:
+        raise InputError(f"sample index {bad[0]} out of range (0..{len(infos) - 1})")
+    planners = Planners([checkpoint] + ([second] if second else []), infos)
     written = []
     for i in samples:
-        if not 0 <= i < len(infos):
-            raise InputError(f"sample index {i} out of range (0..{len(infos) - 1})")
-        with torch.no_grad():
-            plans = [m(collate([ds[i]]))["traj"][0].cumsum(0).numpy() for m, ds in models]
+        plans = planners(i)
         bev_figure(infos[i], plans[0], out / f"bev_{i:05d}.png", second=plans[1] if len(plans) > 1 else None)
         camera_mosaic(infos[i], plans[0], out / f"cams_{i:05d}.png")
         written += [out / f"bev_{i:05d}.png", out / f"cams_{i:05d}.png"]
+    if scene is not None:
+        written.append(scene_animation(infos, planners, scene, out / f"scene_{scene:03d}.gif"))
     return written
+
+
+def training_curves(runs: dict[str, str | Path], path: str | Path, smoothing: float = 0.9) -> Path:
+    """Loss curves of several runs from their TensorBoard events (``<run>/tb``), one panel per loss term.
+
+    TensorBoard's reader drops the steps a resumed run logged again, so a run interrupted and resumed draws
+    one clean curve. Raw values faint, an exponential moving average (``smoothing``) on top.
+    """
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    series = {}
+    for name, run in runs.items():
+        acc = EventAccumulator(str(Path(run) / "tb"), size_guidance={"scalars": 0})
+        acc.Reload()
+        tags = [t for t in acc.Tags()["scalars"] if t.startswith("loss/")]
+        if not tags:
+            raise InputError(f"no loss curves in {Path(run) / 'tb'}; was this run trained?")
+        series[name] = {t[5:]: np.array([(e.step, e.value) for e in acc.Scalars(t)]) for t in tags}
+    terms = [t for t in ("total", "traj", "futbev", "curbev") if any(t in s for s in series.values())]
+    fig, axes = plt.subplots(1, len(terms), figsize=(3.6 * len(terms), 3), dpi=100)
+    for ax, term in zip(np.atleast_1d(axes), terms):
+        for k, (name, s) in enumerate(series.items()):
+            if term not in s:
+                continue
+            steps, vals = s[term][:, 0], s[term][:, 1]
+            ema, m = np.empty_like(vals), 0.0
+            for j, v in enumerate(vals):  # TensorBoard's debiased exponential moving average
+                m = smoothing * m + (1 - smoothing) * v
+                ema[j] = m / (1 - smoothing ** (j + 1))
+            ax.plot(steps, vals, color=f"C{k}", alpha=0.25, lw=0.8)
+            ax.plot(steps, ema, color=f"C{k}", lw=1.6, label=name)
+        ax.set_title(f"L_{term}" if term != "total" else "total loss"), ax.set_xlabel("step")
+        ax.set_yscale("log"), ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return Path(path)
