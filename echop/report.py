@@ -1,0 +1,186 @@
+"""The demo report: ``runs/demo/report.md`` written from ``results.json``.
+
+Every number the report prints is looked up by name in the results; a missing, ``None`` or non-finite one
+is a :class:`ReportError` that names it, never an empty or "nan" cell. The same results give the compact
+table between the ``demo-results`` markers of the README (``echop report --readme README.md``).
+
+``results.json`` (written by ``echop demo``)::
+
+    {"dataset": {...}, "budget": {...},
+     "runs": {"SSR": {"metrics": <metrics.json of echop eval>, "train_seconds": s, "steps": n}, "EchoP": {...}},
+     "curves": "curves.png", "figures": {"bev": [...], "cams": [...], "animation": "scene.gif" or null}}
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+
+from .errors import EchopError
+from .labels import COMMANDS
+from .metrics import HORIZONS, markdown_table
+
+METHODS = ("SSR", "EchoP")  # the two trained models, in table order
+BASELINE = "constant velocity"  # scored by echop eval beside every model; taken from the EchoP run
+README_BEGIN, README_END = "<!-- demo-results:begin -->", "<!-- demo-results:end -->"
+
+
+class ReportError(EchopError, ValueError):
+    """A number or file the report needs is missing; the message names it."""
+
+
+def number(tree: dict, path: str, where: str) -> float:
+    """``tree[a][b]...`` for ``path`` = ``"a.b..."``, required to be a finite number."""
+    node = tree
+    for key in path.split("."):
+        if not isinstance(node, dict) or key not in node:
+            raise ReportError(f"{where}: missing number {path!r}")
+        node = node[key]
+    if isinstance(node, bool) or not isinstance(node, (int, float)) or not math.isfinite(node):
+        raise ReportError(f"{where}: {path!r} is {node!r}, not a finite number")
+    return float(node)
+
+
+def require_open_loop(metrics: dict, where: str) -> dict:
+    """Check that ``metrics`` (``aggregate``'s output) holds every cell of the open-loop table; return it."""
+    for proto in ("uniad", "vad"):
+        for kind in ("L2", "CR"):
+            for h in (*HORIZONS, "avg"):
+                number(metrics, f"{proto}.{kind}.{h}", where)
+    return metrics
+
+
+def _table_rows(results: dict) -> dict[str, dict]:
+    runs = results.get("runs", {})
+    missing = [m for m in METHODS if m not in runs]
+    if missing:
+        raise ReportError(f"results: no run for {', '.join(missing)}")
+    rows = {m: require_open_loop(runs[m].get("metrics", {}).get("model", {}), f"{m} metrics") for m in METHODS}
+    rows[BASELINE] = require_open_loop(runs["EchoP"]["metrics"].get("constant_velocity", {}), "constant-velocity metrics")
+    return rows
+
+
+def _consistency(results: dict) -> str:
+    ssr = number(results, "runs.SSR.metrics.L_curbev", "SSR metrics")
+    lines = ["| method | L_curbev (val mean, lower is more consistent) | relative to SSR |", "|---|---|---|"]
+    for m in METHODS:
+        v = number(results, f"runs.{m}.metrics.L_curbev", f"{m} metrics")
+        lines.append(f"| {m} | {v:.4f} | {100 * (v / ssr - 1):+.1f} % |")
+    return "\n".join(lines)
+
+
+def _per_command(results: dict) -> str:
+    lines = ["| command | samples | " + " | ".join(f"{m} L2 avg (UniAD)" for m in METHODS) + " |", "|---|---|---|---|"]
+    for c in COMMANDS:
+        where = f"EchoP metrics, command {c}"
+        n = int(number(results, f"runs.EchoP.metrics.per_command.{c}.num_samples", where))
+        if n == 0:
+            lines.append(f"| {c} | 0 | – | – |")
+            continue
+        vals = [number(results, f"runs.{m}.metrics.per_command.{c}.uniad.L2.avg", f"{m} metrics, command {c}") for m in METHODS]
+        lines.append(f"| {c} | {n} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
+    return "\n".join(lines)
+
+
+def _file(out: Path, rel, what: str) -> str:
+    if not isinstance(rel, str) or not (out / rel).is_file():
+        raise ReportError(f"results: the {what} file {rel!r} is missing from {out}")
+    return rel
+
+
+def render(results: dict, out: Path) -> str:
+    """The report's markdown; ``out`` is the folder the figure paths are relative to."""
+    rows = _table_rows(results)
+    d, b = results.get("dataset", {}), results.get("budget", {})
+    cmd = ", ".join(f"{c} {100 * number(d, f'commands.{c}', 'dataset'):.1f} %" for c in COMMANDS)
+    lines = [
+        "# echop demo report",
+        "",
+        f"Synthetic nuScenes-format dataset `{d.get('dataroot', '?')}`: {int(number(d, 'scenes', 'dataset'))} scenes, "
+        f"{int(number(d, 'train_samples', 'dataset'))} training and {int(number(d, 'val_samples', 'dataset'))} validation "
+        f"keyframes; commands {cmd}.",
+        f"Both models: preset `{b.get('preset', '?')}`, {int(number(b, 'epochs', 'budget'))} epoch(s) = "
+        f"{int(number(b, 'steps', 'budget'))} steps of batch {int(number(b, 'batch_size', 'budget'))}, seed "
+        f"{int(number(b, 'seed', 'budget'))}; training took "
+        + ", ".join(f"{number(results, f'runs.{m}.train_seconds', m):.0f} s ({m})" for m in METHODS)
+        + ". EMA weights are evaluated.",
+        "",
+        "These are a small model trained for minutes on a small synthetic world: they show the system working end to "
+        "end and are not comparable with the paper's nuScenes numbers.",
+        "",
+        "## Open-loop planning (validation split)",
+        "",
+        "L2 in metres, collision rate (CR) in %. UniAD protocol: the value at the 1/2/3 s step; VAD protocol: the mean "
+        "over the steps up to that horizon (see docs/metrics.md).",
+        "",
+        markdown_table(rows),
+        "",
+        "### By command",
+        "",
+        _per_command(results),
+        "",
+        "## Temporal consistency (L_curbev)",
+        "",
+        "The current BEV reconstructed by the echo pass (predicted future BEV, reversed command) against the encoder's "
+        "current BEV, mean squared error over the validation keyframes. SSR is run through the same echo pass with its "
+        "own modules.",
+        "",
+        _consistency(results),
+        "",
+        "## Training curves",
+        "",
+        f"![training curves]({_file(out, results.get('curves'), 'training-curves')})",
+        "",
+        "## Figures",
+        "",
+        "BEV view in the style of the paper's Fig. 3 (current LiDAR frame, x right, y forward): map from the dataset's "
+        "map annotations, ego in green, agents in red, GT dashed black, EchoP blue, SSR orange. Camera mosaics show the "
+        "EchoP plan (magenta) projected onto the ground.",
+        "",
+    ]
+    figs = results.get("figures", {})
+    bevs, cams = figs.get("bev") or [], figs.get("cams") or []
+    if not bevs or len(bevs) != len(cams):
+        raise ReportError("results: the figures list needs as many BEV figures as camera mosaics, at least one")
+    for bev, cam in zip(bevs, cams):
+        lines += [f"![BEV]({_file(out, bev, 'BEV figure')})", "", f"![cameras]({_file(out, cam, 'camera mosaic')})", ""]
+    if figs.get("animation"):
+        lines += ["A whole validation scene, keyframe by keyframe:", "",
+                  f"![scene]({_file(out, figs['animation'], 'animation')})", ""]
+    return "\n".join(lines)
+
+
+def readme_block(results: dict) -> str:
+    """The compact results table for the README (between the ``demo-results`` markers)."""
+    rows = _table_rows(results)
+    lines = ["| method | L2 avg UniAD (m) | CR avg UniAD (%) | L2 avg VAD (m) | CR avg VAD (%) | L_curbev |",
+             "|---|---|---|---|---|---|"]
+    for name, m in rows.items():
+        cur = (f"{number(results, f'runs.{name}.metrics.L_curbev', f'{name} metrics'):.4f}" if name in METHODS else "–")
+        lines.append(f"| {name} | {m['uniad']['L2']['avg']:.2f} | {m['uniad']['CR']['avg']:.2f} | "
+                     f"{m['vad']['L2']['avg']:.2f} | {m['vad']['CR']['avg']:.2f} | {cur} |")
+    b = results["budget"]
+    lines += ["", f"*Written by `make demo` (preset `{b.get('preset')}`, {int(number(b, 'steps', 'budget'))} steps per "
+                  f"model, seed {int(number(b, 'seed', 'budget'))}); full report: `runs/demo/report.md`.*"]
+    return "\n".join(lines)
+
+
+def write_report(results: dict, out: Path) -> Path:
+    """Write ``report.md`` (and ``results.json``) into ``out``; raises ReportError before writing anything."""
+    text = render(results, out)
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    path = out / "report.md"
+    path.write_text(text + "\n")
+    return path
+
+
+def update_readme(readme: Path, results: dict) -> None:
+    """Replace the text between the README's ``demo-results`` markers with :func:`readme_block`."""
+    text = readme.read_text()
+    pattern = re.compile(re.escape(README_BEGIN) + ".*?" + re.escape(README_END), re.S)
+    if not pattern.search(text):
+        raise ReportError(f"{readme} has no {README_BEGIN} ... {README_END} markers to hold the demo results")
+    block = f"{README_BEGIN}\n{readme_block(results)}\n{README_END}"
+    readme.write_text(pattern.sub(lambda _: block, text))

@@ -1,0 +1,106 @@
+"""The demo report prints every number it is given and refuses to print a missing one."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+
+from echop.labels import COMMANDS
+from echop.metrics import aggregate
+from echop.report import README_BEGIN, README_END, ReportError, number, render, update_readme, write_report
+
+
+def _metrics(l2_scale: float, curbev: float) -> dict:
+    """metrics.json as echop eval writes it, from hand-set per-step errors (L2 grows by l2_scale per step)."""
+    l2 = np.tile(l2_scale * np.arange(1, 7), (4, 1))
+    col = np.zeros((4, 6), bool)
+    col[0, 3] = True  # one collision at 2 s
+    valid = np.ones(4, bool)
+    cmds = np.array([0, 1, 2, 2])
+    return {"model": aggregate(l2, col, valid), "constant_velocity": aggregate(2 * l2, col, valid),
+            "per_command": {c: aggregate(l2, col, valid & (cmds == k)) for k, c in enumerate(COMMANDS)},
+            "L_curbev": curbev, "num_infos": 4}
+
+
+@pytest.fixture()
+def results(tmp_path):
+    for name in ("curves.png", "figures/bev_00001.png", "figures/cams_00001.png"):
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_bytes(b"png")
+    return {"dataset": {"dataroot": "data/demo", "scenes": 2, "train_samples": 30, "val_samples": 10,
+                        "commands": {"right": 0.25, "left": 0.25, "straight": 0.5}},
+            "budget": {"preset": "tiny", "epochs": 1, "steps": 30, "batch_size": 1, "seed": 0},
+            "runs": {"SSR": {"metrics": _metrics(0.2, 0.08), "train_seconds": 10.0, "steps": 30},
+                     "EchoP": {"metrics": _metrics(0.1, 0.06), "train_seconds": 11.0, "steps": 30}},
+            "curves": "curves.png",
+            "figures": {"bev": ["figures/bev_00001.png"], "cams": ["figures/cams_00001.png"], "animation": None}}
+
+
+def test_report_holds_the_numbers(results, tmp_path):
+    path = write_report(results, tmp_path)
+    text = path.read_text()
+    # EchoP: L2 at step k is 0.1 k; UniAD at 1/2/3 s = steps 2/4/6 -> 0.20 0.40 0.60, avg 0.40.
+    assert "| EchoP | UniAD (at step) | 0.20 | 0.40 | 0.60 | 0.40 |" in text
+    # VAD: means of steps 1..2, 1..4, 1..6 -> 0.15 0.25 0.35; CR 1 of 4 samples at step 4 -> 0, 6.25, 4.17 %.
+    assert "| EchoP | VAD (average) | 0.15 | 0.25 | 0.35 | 0.25 | 0.00 | 6.25 | 4.17 |" in text
+    assert "| constant velocity | UniAD (at step) | 0.40 | 0.80 | 1.20 |" in text
+    assert "| EchoP | 0.0600 | -25.0 % |" in text  # L_curbev relative to SSR's 0.08
+    assert "![training curves](curves.png)" in text and "nan" not in text.lower()
+    assert (tmp_path / "results.json").is_file()
+
+
+@pytest.mark.parametrize("path, named", [
+    ("runs.EchoP.metrics.model.vad.L2.2s", "EchoP metrics: .*'vad.L2.2s'"),
+    ("runs.SSR.metrics.L_curbev", "SSR metrics: .*'runs.SSR.metrics.L_curbev'"),
+    ("runs.EchoP.metrics.constant_velocity.uniad.CR.avg", "constant-velocity metrics: .*'uniad.CR.avg'"),
+    ("runs.SSR.metrics.per_command.left.uniad.L2.avg", "SSR metrics, command left: .*L2.avg"),
+    ("runs.SSR.train_seconds", "'runs.SSR.train_seconds'"),
+    ("budget.steps", "budget: .*'steps'"),
+    ("dataset.commands.left", "dataset: .*'commands.left'")])
+@pytest.mark.parametrize("how", ["delete", "none", "nan"])
+def test_a_missing_number_is_an_error_that_names_it(results, tmp_path, path, named, how):
+    broken = copy.deepcopy(results)
+    *parents, leaf = path.split(".")
+    node = broken
+    for key in parents:
+        node = node[key]
+    if how == "delete":
+        del node[leaf]
+    else:
+        node[leaf] = None if how == "none" else math.nan
+    with pytest.raises(ReportError, match=named):
+        write_report(broken, tmp_path)
+    assert not (tmp_path / "report.md").exists()  # nothing half-written
+
+
+def test_missing_run_or_figure_is_an_error(results, tmp_path):
+    no_ssr = copy.deepcopy(results)
+    del no_ssr["runs"]["SSR"]
+    with pytest.raises(ReportError, match="no run for SSR"):
+        render(no_ssr, tmp_path)
+    (tmp_path / "figures/cams_00001.png").unlink()
+    with pytest.raises(ReportError, match="cams_00001.png"):
+        render(results, tmp_path)
+
+
+def test_number_rejects_non_numbers():
+    assert number({"a": {"b": 2}}, "a.b", "x") == 2.0
+    for bad in ({"a": {"b": "2"}}, {"a": {"b": True}}, {"a": 1}, {"a": {"b": math.inf}}):
+        with pytest.raises(ReportError, match="x: "):
+            number(bad, "a.b", "x")
+
+
+def test_readme_block_is_replaced_between_the_markers(results, tmp_path):
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n{README_BEGIN}\nold table\n{README_END}\noutro\n")
+    update_readme(readme, results)
+    text = readme.read_text()
+    assert "old table" not in text and text.startswith("intro\n") and text.endswith("outro\n")
+    assert "| EchoP | 0.40 | 8.33 | 0.25 | 3.47 | 0.0600 |" in text
+    readme.write_text("no markers\n")
+    with pytest.raises(ReportError, match="markers"):
+        update_readme(readme, results)
+    assert readme.read_text() == "no markers\n"
