@@ -1,6 +1,7 @@
 """``echop eval``: run a checkpoint on the val split, write ``predictions.npz`` (the ``score`` format) and
 ``metrics.json``, print the open-loop table (both protocols), a per-command breakdown, the temporal
-consistency L_curbev, and the constant-velocity baseline scored the same way.
+consistency L_curbev, the BEV's spread across samples (a collapse diagnostic), and the constant-velocity
+baseline scored the same way.
 
 Agents in the occupancy follow VAD's test pipeline (spec metrics.md section 3.2): GT boxes of the current
 keyframe with at least one LiDAR point, centre inside the pc_range window (|x| < 15 m, |y| < 30 m) and of a
@@ -48,6 +49,15 @@ def constant_velocity(info: dict) -> np.ndarray:
     return v[None] * np.arange(1, 7)[:, None]
 
 
+def bev_spread(total: torch.Tensor, total_sq: torch.Tensor, n: int) -> float:
+    """How much the BEV varies between samples: the per-element standard deviation across samples, averaged
+    over cells and channels, relative to the elements' RMS. 0 means every sample gets the same BEV (the
+    collapse a world-model loss can drive a short run into), about 1 a BEV that is mostly sample-specific."""
+    mean = total / n
+    std = (total_sq / n - mean**2).clamp(min=0).sqrt()
+    return float(std.mean() / (total_sq / n).mean().sqrt())
+
+
 def evaluate(checkpoint: str, infos_path: str | None, out_dir: str, weights: str = "ema", max_samples: int = 0,
              log=print) -> dict:
     state = load_checkpoint(checkpoint)
@@ -60,7 +70,7 @@ def evaluate(checkpoint: str, infos_path: str | None, out_dir: str, weights: str
         infos = infos[:max_samples]
     ds = PlanningDataset(infos, cfg.data, train=False, seed=cfg.seed)
     loader = DataLoader(ds, batch_size=1, shuffle=False, num_workers=cfg.workers, collate_fn=collate)
-    preds, consistency = [], []
+    preds, consistency, bev_sum, bev_sq = [], [], 0.0, 0.0
     from tqdm import tqdm
 
     with torch.no_grad():
@@ -71,6 +81,8 @@ def evaluate(checkpoint: str, infos_path: str | None, out_dir: str, weights: str
             preds.append(out["traj"][0].cumsum(0).numpy())
             if isinstance(model, EchoP):
                 consistency.append(float(model.consistency(batch)[0]))
+                bev = out["bev"][0].double()  # [HW, C]
+                bev_sum, bev_sq = bev_sum + bev, bev_sq + bev**2
     A = max(1, max(len(agent_futures(i)[2]) for i in infos))
     arrays = {"pred_traj": np.stack(preds), "gt_traj": np.stack([np.cumsum(i["gt_ego_fut_trajs"], 0) for i in infos]),
               "gt_mask": np.stack([np.asarray(i["gt_ego_fut_masks"]) * bool(i["fut_valid_flag"]) for i in infos]),
@@ -89,7 +101,9 @@ def evaluate(checkpoint: str, infos_path: str | None, out_dir: str, weights: str
     metrics = {"checkpoint": str(checkpoint), "weights": weights, "model": aggregate(l2, col, valid),
                "per_command": {c: aggregate(l2, col, valid & (cmds == k)) for k, c in enumerate(COMMANDS)},
                "constant_velocity": aggregate(*per_step(baseline)),
-               "L_curbev": float(np.mean(consistency)) if consistency else None, "num_infos": len(infos)}
+               "L_curbev": float(np.mean(consistency)) if consistency else None,
+               "bev_spread": bev_spread(bev_sum, bev_sq, len(consistency)) if consistency else None,
+               "num_infos": len(infos)}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
     name = "ego-status MLP" if cfg.planner == "ego_mlp" else "EchoP" if cfg.model.cfc else "SSR"
     table = markdown_table({name: metrics["model"], "constant velocity": metrics["constant_velocity"]})
@@ -97,4 +111,5 @@ def evaluate(checkpoint: str, infos_path: str | None, out_dir: str, weights: str
     log(markdown_table({f"command {c}": m for c, m in metrics["per_command"].items() if m["num_samples"]}))
     if consistency:
         log(f"temporal consistency L_curbev: {metrics['L_curbev']:.4f} over {len(consistency)} samples")
+        log(f"BEV spread across samples: {metrics['bev_spread']:.3f} (near 0: the BEV has collapsed to one map)")
     return metrics

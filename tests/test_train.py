@@ -98,7 +98,7 @@ def test_eval_writes_predictions_metrics_and_consistency(train_infos, infos, tmp
 
     m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     n_valid = sum(bool(i["fut_valid_flag"]) for i in infos[1])
-    assert m["model"]["num_samples"] == n_valid and m["L_curbev"] > 0
+    assert m["model"]["num_samples"] == n_valid and m["L_curbev"] > 0 and 0 < m["bev_spread"] < 1
     assert sum(c["num_samples"] for c in m["per_command"].values()) == n_valid
     with np.load(tmp_path / "ev" / "predictions.npz") as f:
         from echop.metrics import score
@@ -107,6 +107,15 @@ def test_eval_writes_predictions_metrics_and_consistency(train_infos, infos, tmp
     # The constant-velocity baseline is exact on a straight constant-speed future, so it must beat a
     # barely trained model on L2.
     assert m["constant_velocity"]["vad"]["L2"]["avg"] < m["model"]["vad"]["L2"]["avg"]
+
+
+def test_bev_spread_is_zero_for_a_collapsed_bev_and_one_for_opposite_bevs():
+    from echop.evaluate import bev_spread
+
+    a = torch.randn(5, 4, dtype=torch.float64)
+    assert bev_spread(3 * a, 3 * a**2, 3) == pytest.approx(0.0, abs=1e-6)  # three identical BEVs
+    ones = torch.ones(5, 4, dtype=torch.float64)
+    assert bev_spread(0 * ones, 2 * ones, 2) == pytest.approx(1.0)  # +1 and -1 everywhere: all sample-specific
 
 
 def test_ego_mlp_baseline_trains_with_the_same_engine(train_infos, infos, tmp_path, capsys):
