@@ -59,7 +59,7 @@ def preset(name: str) -> TrainConfig:
     if name == "tiny":
         model = tiny()
         return TrainConfig(model=model, data=DataConfig(image_size=model.image_size), workers=0, amp="none",
-                           optim=OptimConfig(lr=2e-4, warmup_iters=10, epochs=2))
+                           optim=OptimConfig(lr=2e-4, warmup_iters=10, epochs=2, ema_decay=0.99))  # short CPU runs
     raise ConfigError(f"unknown preset {name!r}; choose from paper, tiny")
 
 
