@@ -3,9 +3,8 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-DEMO_DATA := data/demo
 
-.PHONY: install demo test bench-synth bench-loader clean
+.PHONY: install demo readme-results test bench-synth bench-loader clean
 
 $(STAMP): requirements.txt pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,14 +14,15 @@ $(STAMP): requirements.txt pyproject.toml
 
 install: $(STAMP)
 
-# The main job. For now: the synthetic dataset (generated once, reused on a re-run), its planning
-# infos (rebuilt only when stale) and a summary.
+# The main job (echop/demo.py): the synthetic dataset (generated once, reused on a re-run), SSR and EchoP
+# trained with the same budget and seed, both evaluated with the constant-velocity baseline, figures and
+# runs/demo/report.md. Ctrl-C and run it again: finished stages are reused, training resumes.
 demo: $(STAMP)
-	@if [ ! -f $(DEMO_DATA)/echop_synth.json ]; then \
-		$(VENV)/bin/echop synth --out $(DEMO_DATA) --scenes 8 --seed 0 --overwrite; \
-	else echo "reusing $(DEMO_DATA) (delete it to regenerate)"; fi
-	$(VENV)/bin/echop prepare --dataroot $(DEMO_DATA) --version v1.0-synth --out data/infos/demo_{split}.pkl
-	$(PY) -m benchmarks.bench_synth --summary $(DEMO_DATA)
+	$(VENV)/bin/echop demo
+
+# Copy the demo's results table and a figure into the README (after `make demo`).
+readme-results: $(STAMP)
+	$(VENV)/bin/echop report --run runs/demo --readme README.md --figure docs/figures/demo.png
 
 test: $(STAMP)
 	$(PY) -m pytest -q

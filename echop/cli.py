@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from .errors import EchopError, InputError
 
@@ -107,8 +108,43 @@ def _ablate(args: argparse.Namespace) -> int:
 def _viz(args: argparse.Namespace) -> int:
     from .viz import visualize
 
-    paths = visualize(args.checkpoint, args.data, args.out, [int(s) for s in args.samples.split(",")], args.second)
+    samples = [int(s) for s in args.samples.split(",") if s]
+    paths = visualize(args.checkpoint, args.data, args.out, samples, args.second, args.scene, args.version)
     print("\n".join(str(p) for p in paths))
+    return 0
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from .demo import DemoConfig, demo
+    from .report import update_readme
+
+    cfg = DemoConfig(data=args.data, out=args.out, scenes=args.scenes, synth_seed=args.synth_seed, epochs=args.epochs,
+                     seed=args.seed)
+    try:
+        report = demo(cfg)
+    except KeyboardInterrupt:
+        print("\nechop demo: interrupted; everything finished so far is kept: run it again to continue", file=sys.stderr)
+        return 130
+    if args.readme:
+        update_readme(Path(args.readme), json.loads((report.parent / "results.json").read_text()))
+        print(f"updated the demo results in {args.readme}")
+    print(f"report: {report}")
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from .report import ReportError, readme_figure, update_readme, write_report
+
+    path = Path(args.run) / "results.json"
+    if not path.is_file():
+        raise ReportError(f"{path} does not exist; run `echop demo` (or `make demo`) first")
+    results = json.loads(path.read_text())
+    print(f"report: {write_report(results, Path(args.run))}")
+    if args.readme:
+        update_readme(Path(args.readme), results)
+        print(f"updated the demo results in {args.readme}")
+    if args.figure:
+        print(f"README figure: {readme_figure(results, Path(args.run), Path(args.figure), args.figure_index)}")
     return 0
 
 
@@ -170,11 +206,32 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("viz", help="BEV figures (paper Fig. 3 style) and camera mosaics with the planned trajectory")
     p.add_argument("--checkpoint", required=True)
-    p.add_argument("--data", required=True, help="info pickle from `echop prepare` (real nuScenes or synthetic)")
-    p.add_argument("--samples", default="0", help="comma-separated info indices")
+    p.add_argument("--data", required=True, help="an info pickle from `echop prepare`, or a nuScenes dataroot (real or "
+                   "synthetic; its val infos are built into --out once)")
+    p.add_argument("--version", help="table folder of a --data dataroot (default: the only v1.0-* there)")
+    p.add_argument("--samples", default="0", help="comma-separated info indices ('' for none)")
+    p.add_argument("--scene", type=int, help="also write a GIF of this scene (index in the infos' scene order)")
     p.add_argument("--second", help="a second checkpoint drawn beside the first (e.g. the SSR baseline)")
     p.add_argument("--out", default="runs/viz")
     p.set_defaults(func=_viz)
+
+    p = sub.add_parser("demo", help="the main job: data, SSR and EchoP training, evaluation, figures, runs/demo/report.md")
+    p.add_argument("--data", default="data/demo", help="dataset folder (generated once, reused while settings match)")
+    p.add_argument("--out", default="runs/demo")
+    p.add_argument("--scenes", type=int, default=10)
+    p.add_argument("--synth-seed", type=int, default=1)
+    p.add_argument("--epochs", type=int, default=2, help="training epochs of each model (2: about 4 min each)")
+    p.add_argument("--seed", type=int, default=0, help="training seed, the same for both models")
+    p.add_argument("--readme", help="also write the results table into this README's demo-results block")
+    p.set_defaults(func=_demo)
+
+    p = sub.add_parser("report", help="rewrite report.md from a demo's results.json (and the README's results block)")
+    p.add_argument("--run", default="runs/demo")
+    p.add_argument("--readme", help="README whose demo-results block to update")
+    p.add_argument("--figure", help="also write the README picture (a BEV figure beside its camera mosaic) here")
+    p.add_argument("--figure-index", type=int, default=0,
+                   help="which of the demo's figure pairs (one per command present: right, left, straight)")
+    p.set_defaults(func=_report)
     return parser
 
 

@@ -64,11 +64,31 @@ def _table_rows(results: dict) -> dict[str, dict]:
 
 def _consistency(results: dict) -> str:
     ssr = number(results, "runs.SSR.metrics.L_curbev", "SSR metrics")
-    lines = ["| method | L_curbev (val mean, lower is more consistent) | relative to SSR |", "|---|---|---|"]
+    lines = ["| method | L_curbev (val mean, lower is more consistent) | relative to SSR | BEV spread across samples |",
+             "|---|---|---|---|"]
     for m in METHODS:
         v = number(results, f"runs.{m}.metrics.L_curbev", f"{m} metrics")
-        lines.append(f"| {m} | {v:.4f} | {100 * (v / ssr - 1):+.1f} % |")
+        spread = number(results, f"runs.{m}.metrics.bev_spread", f"{m} metrics")
+        lines.append(f"| {m} | {v:.4f} | {100 * (v / ssr - 1):+.1f} % | {spread:.3f} |")
     return "\n".join(lines)
+
+
+def _reading(results: dict, rows: dict[str, dict]) -> str:
+    """Sentences that follow from the numbers (computed here, never typed by hand)."""
+    l2 = {m: r["uniad"]["L2"]["avg"] for m, r in rows.items()}
+    e, b = l2["EchoP"], l2["SSR"]
+    cur = {m: number(results, f"runs.{m}.metrics.L_curbev", f"{m} metrics") for m in METHODS}
+    out = [f"EchoP's average L2 (UniAD) is {e - b:+.2f} m ({100 * (e / b - 1):+.1f} %) against SSR's and its "
+           f"L_curbev {100 * (cur['EchoP'] / cur['SSR'] - 1):+.1f} %."]
+    if min(e, b) > l2[BASELINE]:
+        spread = max(number(results, f"runs.{m}.metrics.bev_spread", f"{m} metrics") for m in METHODS)
+        out.append(f"Neither trained model beats constant velocity ({l2[BASELINE]:.2f} m) with this budget.")
+        if spread < 0.1:
+            out.append(f"Their BEVs barely vary between samples (spread at most {spread:.3f}), so the plans stay "
+                       "near a per-command mean. In short runs the world-model losses, whose target is the same "
+                       "encoder's BEV of the future frame, favour such a nearly constant BEV (the README's demo "
+                       "section measures it); longer training or pretrained image features are needed.")
+    return " ".join(out)
 
 
 def _per_command(results: dict) -> str:
@@ -117,6 +137,8 @@ def render(results: dict, out: Path) -> str:
         "",
         markdown_table(rows),
         "",
+        _reading(results, rows),
+        "",
         "### By command",
         "",
         _per_command(results),
@@ -125,7 +147,8 @@ def render(results: dict, out: Path) -> str:
         "",
         "The current BEV reconstructed by the echo pass (predicted future BEV, reversed command) against the encoder's "
         "current BEV, mean squared error over the validation keyframes. SSR is run through the same echo pass with its "
-        "own modules.",
+        "own modules. The BEV spread (per-element standard deviation across validation samples over the elements' "
+        "RMS) tells how much the BEV still depends on the input: near 0, every sample gets nearly the same BEV.",
         "",
         _consistency(results),
         "",
@@ -174,6 +197,22 @@ def write_report(results: dict, out: Path) -> Path:
     path = out / "report.md"
     path.write_text(text + "\n")
     return path
+
+
+def readme_figure(results: dict, out: Path, dest: Path, which: int = 0) -> Path:
+    """The README's picture: BEV figure ``which`` beside its camera mosaic (scaled to the same height)."""
+    import cv2
+    import numpy as np
+
+    figs = results.get("figures", {})
+    if which >= min(len(figs.get("bev") or []), len(figs.get("cams") or [])):
+        raise ReportError(f"results: no figure pair {which} to put in the README")
+    bev = cv2.imread(str(out / _file(out, figs["bev"][which], "BEV figure")))
+    cams = cv2.imread(str(out / _file(out, figs["cams"][which], "camera mosaic")))
+    cams = cv2.resize(cams, (round(cams.shape[1] * bev.shape[0] / cams.shape[0]), bev.shape[0]), interpolation=cv2.INTER_AREA)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(dest), np.concatenate([bev, cams], axis=1))
+    return dest
 
 
 def update_readme(readme: Path, results: dict) -> None:

@@ -22,7 +22,7 @@ def _metrics(l2_scale: float, curbev: float) -> dict:
     cmds = np.array([0, 1, 2, 2])
     return {"model": aggregate(l2, col, valid), "constant_velocity": aggregate(2 * l2, col, valid),
             "per_command": {c: aggregate(l2, col, valid & (cmds == k)) for k, c in enumerate(COMMANDS)},
-            "L_curbev": curbev, "num_infos": 4}
+            "L_curbev": curbev, "bev_spread": 0.5, "num_infos": 4}
 
 
 @pytest.fixture()
@@ -47,7 +47,7 @@ def test_report_holds_the_numbers(results, tmp_path):
     # VAD: means of steps 1..2, 1..4, 1..6 -> 0.15 0.25 0.35; CR 1 of 4 samples at step 4 -> 0, 6.25, 4.17 %.
     assert "| EchoP | VAD (average) | 0.15 | 0.25 | 0.35 | 0.25 | 0.00 | 6.25 | 4.17 |" in text
     assert "| constant velocity | UniAD (at step) | 0.40 | 0.80 | 1.20 |" in text
-    assert "| EchoP | 0.0600 | -25.0 % |" in text  # L_curbev relative to SSR's 0.08
+    assert "| EchoP | 0.0600 | -25.0 % | 0.500 |" in text  # L_curbev relative to SSR's 0.08
     assert "![training curves](curves.png)" in text and "nan" not in text.lower()
     assert (tmp_path / "results.json").is_file()
 
@@ -55,6 +55,7 @@ def test_report_holds_the_numbers(results, tmp_path):
 @pytest.mark.parametrize("path, named", [
     ("runs.EchoP.metrics.model.vad.L2.2s", "EchoP metrics: .*'vad.L2.2s'"),
     ("runs.SSR.metrics.L_curbev", "SSR metrics: .*'runs.SSR.metrics.L_curbev'"),
+    ("runs.EchoP.metrics.bev_spread", "EchoP metrics: .*'runs.EchoP.metrics.bev_spread'"),
     ("runs.EchoP.metrics.constant_velocity.uniad.CR.avg", "constant-velocity metrics: .*'uniad.CR.avg'"),
     ("runs.SSR.metrics.per_command.left.uniad.L2.avg", "SSR metrics, command left: .*L2.avg"),
     ("runs.SSR.train_seconds", "'runs.SSR.train_seconds'"),
@@ -104,3 +105,16 @@ def test_readme_block_is_replaced_between_the_markers(results, tmp_path):
     with pytest.raises(ReportError, match="markers"):
         update_readme(readme, results)
     assert readme.read_text() == "no markers\n"
+
+
+def test_readme_figure_puts_the_bev_beside_the_cameras(results, tmp_path):
+    import cv2
+
+    from echop.report import readme_figure
+
+    cv2.imwrite(str(tmp_path / "figures/bev_00001.png"), np.full((70, 40, 3), 10, np.uint8))
+    cv2.imwrite(str(tmp_path / "figures/cams_00001.png"), np.full((140, 300, 3), 200, np.uint8))
+    img = cv2.imread(str(readme_figure(results, tmp_path, tmp_path / "docs/demo.png")))
+    assert img.shape == (70, 40 + 150, 3) and img[:, :40].max() == 10 and img[:, 40:].min() == 200
+    with pytest.raises(ReportError, match="no figure pair 1"):
+        readme_figure(results, tmp_path, tmp_path / "docs/demo.png", which=1)

@@ -37,3 +37,26 @@ def test_viz_command(infos, tmp_path, capsys):
     assert files == ["bev_00000.png", "bev_00003.png", "cams_00000.png", "cams_00003.png"]
     assert all((tmp_path / "viz" / f).stat().st_size > 1000 for f in files)
     assert cli.main(["viz", "--checkpoint", ckpt, "--data", str(infos[2]["val"]), "--samples", "999"]) == 2
+
+
+def test_viz_from_a_dataroot_writes_a_scene_gif(tiny_dataset, infos, tmp_path):
+    from PIL import Image
+
+    from echop import cli
+    from echop.config import load
+    from echop.train import train
+
+    root, _ = tiny_dataset
+    cfg = load("tiny", None, [f"train_infos={infos[2]['train']}", f"run_dir={tmp_path / 'run'}", "max_steps=1"])
+    ckpt = train(cfg, log=lambda *_: None)["last_checkpoint"]
+    out = tmp_path / "viz"
+    assert cli.main(["viz", "--checkpoint", ckpt, "--data", str(root), "--samples", "1", "--scene", "0",
+                     "--out", str(out)]) == 0
+    val = infos[1]
+    first_scene = [i for i in val if i["scene_token"] == val[0]["scene_token"]]
+    with Image.open(out / "scene_000.gif") as gif:
+        assert gif.n_frames == len(first_scene) and gif.size[0] > gif.size[1]
+    assert (out / "infos_val.pkl").is_file() and (out / "bev_00001.png").stat().st_size > 1000
+    assert cli.main(["viz", "--checkpoint", ckpt, "--data", str(root), "--samples", "", "--scene", "99",
+                     "--out", str(out)]) == 2
+    assert cli.main(["viz", "--checkpoint", ckpt, "--data", str(tmp_path), "--out", str(out)]) == 2  # no tables
