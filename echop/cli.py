@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 from .errors import EchopError, InputError
@@ -120,6 +121,7 @@ def _demo(args: argparse.Namespace) -> int:
 
     cfg = DemoConfig(data=args.data, out=args.out, scenes=args.scenes, synth_seed=args.synth_seed, epochs=args.epochs,
                      seed=args.seed)
+    t0 = time.time()
     try:
         report = demo(cfg)
     except KeyboardInterrupt:
@@ -128,7 +130,7 @@ def _demo(args: argparse.Namespace) -> int:
     if args.readme:
         update_readme(Path(args.readme), json.loads((report.parent / "results.json").read_text()))
         print(f"updated the demo results in {args.readme}")
-    print(f"report: {report}")
+    print(f"report: {report} (this run of echop demo: {(time.time() - t0) / 60:.1f} min)")
     return 0
 
 

@@ -194,7 +194,8 @@ def training_curves(runs: dict[str, str | Path], path: str | Path, smoothing: fl
     """Loss curves of several runs from their TensorBoard events (``<run>/tb``), one panel per loss term.
 
     TensorBoard's reader drops the steps a resumed run logged again, so a run interrupted and resumed draws
-    one clean curve. Raw values faint, an exponential moving average (``smoothing``) on top.
+    one clean curve. Raw values faint, on top their exponential moving average (``smoothing``) taken in log
+    space to match the log axis.
     """
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -212,11 +213,12 @@ def training_curves(runs: dict[str, str | Path], path: str | Path, smoothing: fl
         for k, (name, s) in enumerate(series.items()):
             if term not in s:
                 continue
-            steps, vals = s[term][:, 0], s[term][:, 1]
+            keep = s[term][:, 1] > 0  # a keyframe without a future has exactly zero loss: not a point of the curve
+            steps, vals = s[term][keep, 0], s[term][keep, 1]
             ema, m = np.empty_like(vals), 0.0
-            for j, v in enumerate(vals):  # TensorBoard's debiased exponential moving average
+            for j, v in enumerate(np.log(vals)):  # debiased moving average (as TensorBoard's), in log space
                 m = smoothing * m + (1 - smoothing) * v
-                ema[j] = m / (1 - smoothing ** (j + 1))
+                ema[j] = np.exp(m / (1 - smoothing ** (j + 1)))
             ax.plot(steps, vals, color=f"C{k}", alpha=0.25, lw=0.8)
             ax.plot(steps, ema, color=f"C{k}", lw=1.6, label=name)
         ax.set_title(f"L_{term}" if term != "total" else "total loss"), ax.set_xlabel("step")
