@@ -74,9 +74,19 @@ def ensure_infos(root: Path, log=print) -> dict[str, Path]:
 
     from .data.prepare import prepare
 
-    with tqdm(unit="keyframe", desc="[infos] echop prepare") as bar:
-        return prepare(str(root), VERSION, str(root.parent / "infos" / f"{root.name}_{{split}}.pkl"),
-                       progress=lambda: bar.update(1), log=lambda m: log(f"[infos] {m}"))
+    bars = []  # opened on the first keyframe built, so reused infos draw no empty bar
+
+    def tick():
+        if not bars:
+            bars.append(tqdm(unit="keyframe", desc="[infos] echop prepare"))
+        bars[0].update(1)
+
+    try:
+        return prepare(str(root), VERSION, str(root.parent / "infos" / f"{root.name}_{{split}}.pkl"), progress=tick,
+                       log=lambda m: log(f"[infos] {m}"))
+    finally:
+        for bar in bars:
+            bar.close()
 
 
 def drop_stale_runs(out: Path, made_from: dict, log=print) -> None:

@@ -113,6 +113,10 @@ def _file(out: Path, rel, what: str) -> str:
 def render(results: dict, out: Path) -> str:
     """The report's markdown; ``out`` is the folder the figure paths are relative to."""
     rows = _table_rows(results)
+    steps = {m: int(number(results, f"runs.{m}.steps", m)) for m in METHODS}
+    if len(set(steps.values())) > 1:
+        raise ReportError(f"results: the models were trained for different numbers of steps ({steps}); "
+                          f"the comparison needs the same budget")
     d, b = results.get("dataset", {}), results.get("budget", {})
     cmd = ", ".join(f"{c} {100 * number(d, f'commands.{c}', 'dataset'):.1f} %" for c in COMMANDS)
     lines = [

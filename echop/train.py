@@ -194,7 +194,7 @@ def train(cfg: TrainConfig, resume: str | None = None, log=print) -> dict:
             total = losses["total"]
             if not torch.isfinite(total):
                 nonfinite += 1
-                warnings.warn(f"non-finite loss ({float(total)}) at step {step}, samples {batch['token']}: step skipped")
+                warnings.warn(f"non-finite loss ({float(total.detach())}) at step {step}, samples {batch['token']}: step skipped")
                 if nonfinite >= cfg.max_nonfinite:
                     raise NonFiniteLoss(f"{nonfinite} non-finite losses in a row (last samples {batch['token']}); "
                                         f"stopping. The last good checkpoint in {ckpt_dir} is intact")

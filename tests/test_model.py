@@ -57,8 +57,9 @@ def test_overfits_one_batch():
         opt.zero_grad()
         (loss["traj"]).backward()
         opt.step()
-        first = first if first is not None else float(loss["traj"])
-    assert float(loss["traj"]) < 0.05 * first and float(loss["traj"]) < 0.02
+        first = first if first is not None else float(loss["traj"].detach())
+    last = float(loss["traj"].detach())
+    assert last < 0.05 * first and last < 0.02
 
 
 def test_echo_loss_reaches_the_shared_modules():

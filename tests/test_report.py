@@ -82,6 +82,10 @@ def test_missing_run_or_figure_is_an_error(results, tmp_path):
     del no_ssr["runs"]["SSR"]
     with pytest.raises(ReportError, match="no run for SSR"):
         render(no_ssr, tmp_path)
+    uneven = copy.deepcopy(results)
+    uneven["runs"]["SSR"]["steps"] = 29
+    with pytest.raises(ReportError, match="different numbers of steps"):
+        render(uneven, tmp_path)
     (tmp_path / "figures/cams_00001.png").unlink()
     with pytest.raises(ReportError, match="cams_00001.png"):
         render(results, tmp_path)
