@@ -179,7 +179,7 @@ def demo(cfg: DemoConfig = DemoConfig(), log=print) -> Path:
     for name, overrides in MODELS.items():
         train_cfg = load("tiny", None, [*overrides, f"train_infos={paths['train']}", f"val_infos={paths['val']}",
                                         f"run_dir={out / name.lower()}", f"optim.epochs={cfg.epochs}", f"seed={cfg.seed}",
-                                        f"save_every={cfg.save_every}", "keep_last=2", "log_every=5"])
+                                        f"save_every={cfg.save_every}", "keep_last=1", "log_every=5"])
         runs[name] = ensure_trained(name, train_cfg, log)
         runs[name]["metrics"] = ensure_evaluated(name, Path(runs[name]["checkpoint"]), paths["val"],
                                                  out / name.lower() / "eval", log)

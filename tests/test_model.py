@@ -104,7 +104,7 @@ def test_determinism_with_a_fixed_seed():
     for _ in range(2):
         torch.manual_seed(7)
         model = build("tiny").train()
-        runs.append({k: float(v) for k, v in model(make_batch(model.cfg, seed=3))["losses"].items()})
+        runs.append({k: float(v.detach()) for k, v in model(make_batch(model.cfg, seed=3))["losses"].items()})
     assert runs[0] == runs[1]
     assert tiny().cfc and not build("tiny", cfc=False).cfg.cfc
 
