@@ -17,6 +17,7 @@ Ctrl-C at any point leaves only complete files behind (all writes are atomic or 
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +26,7 @@ import numpy as np
 
 from .ablate import ABLATIONS
 from .config import load
+from .errors import InputError
 from .labels import COMMANDS
 from .report import write_report
 
@@ -46,6 +48,22 @@ class DemoConfig:
     save_every: int = 50
 
 
+def read_json(path: Path) -> dict | None:
+    """The JSON object in ``path``, or None when it is missing or was cut short by an interruption."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def write_json(path: Path, data: dict) -> None:
+    """Atomic: a temp file, then rename, so an interrupted write leaves the previous file or none."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
+
+
 def ensure_dataset(cfg: DemoConfig, log=print) -> Path:
     """Generate the dataset unless ``cfg.data`` already holds one made with the same settings."""
     from tqdm import tqdm
@@ -55,13 +73,16 @@ def ensure_dataset(cfg: DemoConfig, log=print) -> Path:
     root = Path(cfg.data)
     meta_path = root / "echop_synth.json"
     if meta_path.is_file():
-        saved = json.loads(meta_path.read_text())["config"]
+        saved = (read_json(meta_path) or {}).get("config", {})
         wanted = {"scenes": cfg.scenes, "seed": cfg.synth_seed, "keyframes": cfg.keyframes, "width": cfg.image_size[0],
                   "height": cfg.image_size[1], "version": VERSION}
         if all(saved.get(k) == v for k, v in wanted.items()):
             log(f"[data] reusing {root} ({cfg.scenes} scenes, seed {cfg.synth_seed}; delete it to regenerate)")
             return root
         log(f"[data] {root} was generated with other settings; regenerating it")
+    elif root.exists() and any(root.iterdir()):
+        raise InputError(f"{root} is not empty and holds no echop synthetic dataset (no echop_synth.json); "
+                         f"the demo will not overwrite it: pass another --data folder")
     synth = SynthConfig(out=str(root), scenes=cfg.scenes, seed=cfg.synth_seed, keyframes=cfg.keyframes,
                         width=cfg.image_size[0], height=cfg.image_size[1], version=VERSION, overwrite=True)
     with tqdm(total=cfg.scenes, unit="scene", desc="[data] echop synth") as bar:
@@ -94,13 +115,13 @@ def drop_stale_runs(out: Path, made_from: dict, log=print) -> None:
     import shutil
 
     record = out / "made_from.json"
-    if record.is_file() and json.loads(record.read_text()) != made_from:
+    if record.is_file() and read_json(record) != made_from:
         stale = [out / m.lower() for m in MODELS if (out / m.lower()).exists()]
         if stale:
             log(f"[train] {out} holds runs from another dataset or seed; starting them afresh")
         for run in stale:
             shutil.rmtree(run)
-    record.write_text(json.dumps(made_from))
+    write_json(record, made_from)
 
 
 def ensure_trained(name: str, tcfg, log=print) -> dict:
@@ -110,7 +131,7 @@ def ensure_trained(name: str, tcfg, log=print) -> dict:
     run = Path(tcfg.run_dir)
     ckpts = sorted((run / "checkpoints").glob("step_*.pt"))
     timing = run / "train_seconds.json"  # wall time spent training, interrupted attempts included
-    before = json.loads(timing.read_text())["seconds"] if ckpts and timing.is_file() else 0.0
+    before = (read_json(timing) or {}).get("seconds", 0.0) if ckpts else 0.0
     resume = None
     if ckpts:
         state = load_checkpoint(ckpts[-1])
@@ -127,7 +148,7 @@ def ensure_trained(name: str, tcfg, log=print) -> dict:
         summary = train(tcfg, resume=resume, log=lambda m: log(f"[train] {name}: {m}"))
     finally:
         seconds = before + time.time() - t0
-        timing.write_text(json.dumps({"seconds": seconds}))
+        write_json(timing, {"seconds": seconds})
     return {"checkpoint": summary["last_checkpoint"], "steps": summary["steps"], "train_seconds": seconds}
 
 
@@ -135,11 +156,10 @@ def ensure_evaluated(name: str, ckpt: Path, val: Path, out: Path, log=print) -> 
     from .evaluate import evaluate
 
     path = out / "metrics.json"
-    if path.is_file():
-        metrics = json.loads(path.read_text())
-        if metrics.get("checkpoint") == str(ckpt):
-            log(f"[eval] {name}: reusing {path}")
-            return metrics
+    metrics = read_json(path)
+    if metrics is not None and metrics.get("checkpoint") == str(ckpt):
+        log(f"[eval] {name}: reusing {path}")
+        return metrics
     log(f"[eval] {name}: {ckpt}")
     return evaluate(str(ckpt), str(val), str(out), log=lambda m: log(f"[eval] {name}:\n{m}"))
 

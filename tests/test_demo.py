@@ -67,3 +67,21 @@ def test_runs_from_another_dataset_or_seed_are_not_continued(tmp_path):
     assert (tmp_path / "ssr").is_dir() and (tmp_path / "echop").is_dir() and not logs
     drop_stale_runs(tmp_path, {"tables_digest": "b", "seed": 0}, logs.append)
     assert not (tmp_path / "ssr").exists() and not (tmp_path / "echop").exists() and "afresh" in logs[0]
+
+
+def test_cut_short_json_is_treated_as_missing(tmp_path):
+    from echop.demo import read_json, write_json
+
+    write_json(tmp_path / "m.json", {"checkpoint": "a"})
+    assert read_json(tmp_path / "m.json") == {"checkpoint": "a"}
+    (tmp_path / "m.json").write_text('{"checkpoint": "a", "mod')  # interrupted mid-write
+    assert read_json(tmp_path / "m.json") is None and read_json(tmp_path / "absent.json") is None
+
+
+def test_demo_never_overwrites_a_folder_that_is_not_its_dataset(tmp_path):
+    from echop import cli
+
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "precious.txt").write_text("keep me")
+    assert cli.main(["demo", "--data", str(tmp_path / "mine"), "--out", str(tmp_path / "runs")]) == 2
+    assert (tmp_path / "mine" / "precious.txt").read_text() == "keep me"
