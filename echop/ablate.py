@@ -7,10 +7,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .config import load
 from .errors import InputError
-from .evaluate import evaluate
-from .train import train
 
 ABLATIONS: dict[str, list[str]] = {
     "EchoP (CFC)": [],
@@ -25,6 +22,10 @@ ABLATIONS: dict[str, list[str]] = {
 
 
 def ablate(preset: str, out_dir: str, overrides: list[str], only: list[str] | None = None, log=print) -> dict:
+    from .config import load
+    from .evaluate import evaluate
+    from .train import train
+
     out = Path(out_dir)
     names = only or list(ABLATIONS)
     unknown = [n for n in names if n not in ABLATIONS]

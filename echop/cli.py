@@ -217,13 +217,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/viz")
     p.set_defaults(func=_viz)
 
+    from .demo import DemoConfig  # its defaults are the demo's
+
+    d = DemoConfig()
     p = sub.add_parser("demo", help="the main job: data, SSR and EchoP training, evaluation, figures, runs/demo/report.md")
-    p.add_argument("--data", default="data/demo", help="dataset folder (generated once, reused while settings match)")
-    p.add_argument("--out", default="runs/demo")
-    p.add_argument("--scenes", type=int, default=10)
-    p.add_argument("--synth-seed", type=int, default=1)
-    p.add_argument("--epochs", type=int, default=2, help="training epochs of each model (2: about 4 min each)")
-    p.add_argument("--seed", type=int, default=0, help="training seed, the same for both models")
+    p.add_argument("--data", default=d.data, help="dataset folder (generated once, reused while settings match)")
+    p.add_argument("--out", default=d.out)
+    p.add_argument("--scenes", type=int, default=d.scenes)
+    p.add_argument("--synth-seed", type=int, default=d.synth_seed)
+    p.add_argument("--epochs", type=int, default=d.epochs, help="training epochs of each model (2: about 4 min each)")
+    p.add_argument("--seed", type=int, default=d.seed, help="training seed, the same for both models")
     p.add_argument("--readme", help="also write the results table into this README's demo-results block")
     p.set_defaults(func=_demo)
 

@@ -25,7 +25,6 @@ from pathlib import Path
 import numpy as np
 
 from .ablate import ABLATIONS
-from .config import load
 from .errors import InputError
 from .labels import COMMANDS
 from .report import write_report
@@ -187,6 +186,7 @@ def dataset_summary(root: Path, paths: dict[str, Path]) -> dict:
 
 def demo(cfg: DemoConfig = DemoConfig(), log=print) -> Path:
     """Run every stage (each reused when complete); returns the report's path."""
+    from .config import load
     from .data.infos import load_infos
     from .viz import training_curves, visualize
 
