@@ -17,13 +17,12 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from .config import from_dict
 from .data.dataset import PlanningDataset, collate
 from .data.infos import NAME_MAPPING, PC_RANGE, load_infos
 from .labels import COMMANDS
 from .metrics import aggregate, markdown_table, per_step
 from .model.echop import EchoP
-from .train import build_model, load_checkpoint
+from .train import load_model
 
 
 def agent_futures(info: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -60,11 +59,7 @@ def bev_spread(total: torch.Tensor, total_sq: torch.Tensor, n: int) -> float:
 
 def evaluate(checkpoint: str, infos_path: str | None, out_dir: str, weights: str = "ema", max_samples: int = 0,
              log=print) -> dict:
-    state = load_checkpoint(checkpoint)
-    cfg = from_dict(state["config"])
-    model = build_model(cfg)
-    model.load_state_dict(state["ema" if weights == "ema" else "model"])
-    model.eval()
+    model, cfg = load_model(checkpoint, weights)
     infos, _ = load_infos(infos_path or cfg.val_infos)
     if max_samples:
         infos = infos[:max_samples]

@@ -103,6 +103,15 @@ def build_model(cfg: TrainConfig) -> nn.Module:
     raise InputError(f"planner must be 'echop' or 'ego_mlp', got {cfg.planner!r}")
 
 
+def load_model(checkpoint: str | Path, weights: str = "ema") -> tuple[nn.Module, TrainConfig]:
+    """A checkpoint's model in eval mode with its EMA (``"ema"``) or raw (``"raw"``) weights, and its config."""
+    state = load_checkpoint(checkpoint)
+    cfg = from_dict(state["config"])
+    model = build_model(cfg)
+    model.load_state_dict(state["ema" if weights == "ema" else "model"])
+    return model.eval(), cfg
+
+
 def param_groups(model: nn.Module, cfg: TrainConfig) -> list[dict]:
     backbone = [p for p in model.backbone.parameters() if p.requires_grad] if hasattr(model, "backbone") else []
     ids = {id(p) for p in backbone}

@@ -123,17 +123,13 @@ class Planners:
     """One or two checkpoints (EMA weights) planning on the samples of ``infos``: cumulative positions [6, 2]."""
 
     def __init__(self, checkpoints: list[str], infos: list[dict]):
-        from .config import from_dict
         from .data.dataset import PlanningDataset
-        from .train import build_model, load_checkpoint
+        from .train import load_model
 
         self.models = []
         for ckpt in checkpoints:
-            state = load_checkpoint(ckpt)
-            cfg = from_dict(state["config"])
-            model = build_model(cfg)
-            model.load_state_dict(state["ema"])
-            self.models.append((model.eval(), PlanningDataset(infos, cfg.data, train=False)))
+            model, cfg = load_model(ckpt)
+            self.models.append((model, PlanningDataset(infos, cfg.data, train=False)))
 
     def __call__(self, i: int) -> list[np.ndarray]:
         import torch
