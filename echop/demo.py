@@ -39,7 +39,7 @@ class DemoConfig:
     data: str = "data/demo"
     out: str = "runs/demo"
     scenes: int = 10  # 8 train + 2 val scenes of 20 s
-    synth_seed: int = 1  # its 10 scenes hold 17 % right and 17 % left commands
+    synth_seed: int = 1  # its 10 scenes: right 19.7 %, left 18.8 %, straight 61.5 % of the keyframes
     keyframes: int = 40
     image_size: tuple[int, int] = (640, 360)
     epochs: int = 2
