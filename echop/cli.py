@@ -117,7 +117,6 @@ def _viz(args: argparse.Namespace) -> int:
 
 def _demo(args: argparse.Namespace) -> int:
     from .demo import DemoConfig, demo
-    from .report import update_readme
 
     cfg = DemoConfig(data=args.data, out=args.out, scenes=args.scenes, synth_seed=args.synth_seed, epochs=args.epochs,
                      seed=args.seed)
@@ -127,9 +126,6 @@ def _demo(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print("\nechop demo: interrupted; everything finished so far is kept: run it again to continue", file=sys.stderr)
         return 130
-    if args.readme:
-        update_readme(Path(args.readme), json.loads((report.parent / "results.json").read_text()))
-        print(f"updated the demo results in {args.readme}")
     print(f"report: {report} (this run of echop demo: {(time.time() - t0) / 60:.1f} min)")
     return 0
 
@@ -227,7 +223,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--synth-seed", type=int, default=d.synth_seed)
     p.add_argument("--epochs", type=int, default=d.epochs, help="training epochs of each model (2: about 4 min each)")
     p.add_argument("--seed", type=int, default=d.seed, help="training seed, the same for both models")
-    p.add_argument("--readme", help="also write the results table into this README's demo-results block")
     p.set_defaults(func=_demo)
 
     p = sub.add_parser("report", help="rewrite report.md from a demo's results.json (and the README's results block)")

@@ -75,7 +75,7 @@ def evaluate(checkpoint: str, infos_path: str | None, out_dir: str, weights: str
             out = model(batch)
             preds.append(out["traj"][0].cumsum(0).numpy())
             if isinstance(model, EchoP):
-                consistency.append(float(model.consistency(batch)[0]))
+                consistency.append(float(model.consistency(out["bev"], batch["ego_fut_cmd"].argmax(-1))[0]))
                 bev = out["bev"][0].double()  # [HW, C]
                 bev_sum, bev_sq = bev_sum + bev, bev_sq + bev**2
     A = max(1, max(len(agent_futures(i)[2]) for i in infos))

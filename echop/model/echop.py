@@ -172,13 +172,11 @@ class EchoP(nn.Module):
         return out
 
     @torch.no_grad()
-    def consistency(self, batch: dict) -> torch.Tensor:
-        """The paper's temporal-consistency metric L_curbev [B] for any checkpoint: run the cycle
-        Current -> Future -> Current without gradient and compare the echo with B_t. A model trained
-        without CFC runs the echo with its own (forward) waypoint queries and world model."""
-        cmd = batch["ego_fut_cmd"].argmax(-1)
-        prev_bev = self.history_bev(batch["img"][:, :-1], batch["lidar2img"][:, :-1], batch["can_bus"][:, :-1])
-        bev = self.bev(batch["img"][:, -1], batch["lidar2img"][:, -1], batch["can_bus"][:, -1], prev_bev)
+    def consistency(self, bev: torch.Tensor, cmd: torch.Tensor) -> torch.Tensor:
+        """The paper's temporal-consistency metric L_curbev [B] for any checkpoint, from the current BEV
+        [B, HW, C] of a forward pass and the command [B]: run the cycle Current -> Future -> Current without
+        gradient and compare the echo with B_t. A model trained without CFC runs the echo with its own
+        (forward) waypoint queries and world model."""
         trajs, s, _ = self.plan(bev, cmd, self.waypoints)
         fut = self.world(s, select_command(trajs, cmd), original=bev)
         rev = self.reverse[cmd]
