@@ -104,18 +104,21 @@ def per_step(data: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def aggregate(l2: np.ndarray, col: np.ndarray, valid: np.ndarray) -> dict:
-    """Both protocols from per-step values; L2 in m, CR in %."""
+    """Both protocols from per-step values; L2 in m, CR in %. ``collisions`` gives each CR's counts as
+    [colliding, scored]: samples colliding at the horizon step (UniAD), colliding (sample, step) pairs
+    up to the horizon (VAD), so that a 0 % rate can be read against how much was scored."""
     l2, col = l2[valid], col[valid].astype(np.float64)
     out = {"num_samples": int(valid.sum())}
     for name in ("vad", "uniad"):
-        res = {"L2": {}, "CR": {}}
+        res = {"L2": {}, "CR": {}, "collisions": {}}
         for h, n in HORIZONS.items():
             if name == "vad":
-                l2_h, cr_h = l2[:, :n].mean(-1), col[:, :n].mean(-1)
+                l2_h, cr_h, hits = l2[:, :n].mean(-1), col[:, :n].mean(-1), col[:, :n]
             else:
-                l2_h, cr_h = l2[:, n - 1], col[:, n - 1]
+                l2_h, cr_h, hits = l2[:, n - 1], col[:, n - 1], col[:, n - 1]
             res["L2"][h] = float(l2_h.mean()) if len(l2_h) else float("nan")
             res["CR"][h] = 100.0 * float(cr_h.mean()) if len(cr_h) else float("nan")
+            res["collisions"][h] = [int(hits.sum()), int(hits.size)]
         for k in ("L2", "CR"):
             res[k]["avg"] = float(np.mean([res[k][h] for h in HORIZONS]))
         out[name] = res

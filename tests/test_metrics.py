@@ -44,6 +44,17 @@ def test_collision_exactly_at_the_2s_step():
     assert r["uniad"]["CR"] == pytest.approx({"1s": 0.0, "2s": 100.0, "3s": 0.0, "avg": 100 / 3})
 
 
+def test_collision_counts_give_each_rate_its_numerator_and_denominator():
+    d = case(n=4)
+    d["gt_traj"][:, :, 0] = -10.0
+    put_car(d, 0, 3, 0.0, STRAIGHT[3, 1] + 1.0)  # sample 0 collides at step 3 (2.0 s) only
+    put_car(d, 1, 5, 0.0, STRAIGHT[5, 1] + 1.0)  # sample 1 at step 5 (3.0 s) only
+    r = score(d)
+    assert r["uniad"]["collisions"] == {"1s": [0, 4], "2s": [1, 4], "3s": [1, 4]}  # samples at the step
+    assert r["vad"]["collisions"] == {"1s": [0, 8], "2s": [1, 16], "3s": [2, 24]}  # (sample, step) pairs
+    assert r["uniad"]["CR"]["2s"] == 25.0 and r["vad"]["CR"]["3s"] == pytest.approx(100 * 2 / 24)
+
+
 def test_steps_where_the_gt_collides_are_excluded():
     d = case()
     put_car(d, 0, 3, 0.0, STRAIGHT[3, 1] + 1.0)  # both the plan and the GT run into it at step 3
