@@ -52,3 +52,22 @@ def test_vad_command_rule():
     assert vad_command(np.array([2.0, 10.0])) == 0  # right (x >= 2 m)
     assert vad_command(np.array([-2.0, 10.0])) == 1  # left (x <= -2 m)
     assert vad_command(np.array([1.99, 10.0])) == 2 and vad_command(np.array([-1.99, 3.0])) == 2
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_traffic_multiplier_makes_denser_traffic_and_one_keeps_the_default(family):
+    """--traffic scales each family's vehicle counts (2.5x: more vehicles at the start, where free-space checks
+    allow, and clearly more after 8 s of spawning); 1.0 draws exactly the default world."""
+    counts = {}
+    for traffic in (1.0, 2.5):
+        n0 = n8 = 0
+        for seed in (11, 12, 13):
+            world = build_world(family, seed, traffic)
+            n0 += len(world.road.vehicles)
+            log = simulate(world, seed, 8.0)
+            n8 += len(world.road.vehicles)
+            assert not log.ego_crashed or traffic > 1  # dense scenes may crash: the generator re-simulates those
+        counts[traffic] = (n0, n8)
+    assert counts[2.5][0] > counts[1.0][0] and counts[2.5][1] > 1.5 * counts[1.0][1], counts
+    default = build_world(family, 11)
+    assert [tuple(v.position) for v in default.road.vehicles] == [tuple(v.position) for v in build_world(family, 11, 1.0).road.vehicles]

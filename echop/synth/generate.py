@@ -55,6 +55,7 @@ class SynthConfig:
     families: tuple[str, ...] = FAMILIES
     version: str = "v1.0-synth"
     val_every: int = 5  # every val_every-th scene goes to val
+    traffic: float = 1.0  # traffic density multiplier (vehicle counts and spawn rates of every family)
     workers: int = 2
     overwrite: bool = False
 
@@ -75,6 +76,8 @@ def validate(cfg: SynthConfig) -> Path:
         raise SynthError(f"--scenes must be at least 1 (got {cfg.scenes})")
     if cfg.keyframes < 2:
         raise SynthError(f"--keyframes must be at least 2 (got {cfg.keyframes})")
+    if not 0.1 <= cfg.traffic <= 5:
+        raise SynthError(f"--traffic must be between 0.1 and 5 (got {cfg.traffic})")
     if cfg.width < 16 or cfg.height < 16:
         raise SynthError(f"--image-size must be at least 16x16 (got {cfg.width}x{cfg.height})")
     unknown = [f for f in cfg.families if f not in FAMILIES]
@@ -118,7 +121,7 @@ def _run_scene(job: SceneJob) -> SceneRecords:
     rejected = []
     for attempt in range(MAX_ATTEMPTS):
         sub_seed = job.seed * 1000 + attempt
-        world = build_world(job.family, sub_seed)
+        world = build_world(job.family, sub_seed, job.traffic)
         log = simulate(world, sub_seed, duration)
         if not log.ego_crashed:
             break
@@ -146,7 +149,7 @@ def generate(cfg: SynthConfig, progress=None) -> dict:
         families = family_plan(cfg)
         names = scene_names(cfg.scenes)
         jobs = [SceneJob(i, names[i], families[i], int(np.random.default_rng([cfg.seed, 2, i]).integers(1 << 30)),
-                         str(tmp), cfg.width, cfg.height, cfg.keyframes) for i in range(cfg.scenes)]
+                         str(tmp), cfg.width, cfg.height, cfg.keyframes, cfg.traffic) for i in range(cfg.scenes)]
         tables = {k: list(v) for k, v in static_tables().items()}
         for k in TABLES:
             tables.setdefault(k, [])

@@ -10,6 +10,7 @@ spec closed_loop.md section 2.3) are never called.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from types import SimpleNamespace
 
@@ -113,7 +114,7 @@ def _idm(road: Road, lane_index: tuple, s: float, speed: float, destination: str
 
 
 # ---------------------------------------------------------------------------------------------- families
-def intersection(rng: np.random.Generator) -> World:
+def intersection(rng: np.random.Generator, traffic: float = 1.0) -> World:
     """Four-way junction (highway-env's intersection road). The ego comes from the south, turns left,
     right or goes straight, and yields to the prioritised east-west traffic."""
     host = SimpleNamespace(np_random=rng, config={"show_trajectories": False,
@@ -122,7 +123,8 @@ def intersection(rng: np.random.Generator) -> World:
     IntersectionEnv._make_road(host)
     road = host.road
     spawn_p = float(rng.uniform(0.35, 0.8))
-    for s in np.linspace(0, 80, int(rng.integers(4, 12))):
+    spawns = max(1, math.ceil(traffic))  # spawn attempts per second, each with probability spawn_p * traffic / spawns
+    for s in np.linspace(0, 80, round(int(rng.integers(4, 12)) * traffic)):
         IntersectionEnv._spawn_vehicle(host, s)
     destination = rng.choice(["o1", "o2", "o3"], p=[0.45, 0.17, 0.38])  # left, straight, right
     ego = _make_ego(road, ("o0", "ir0", 0), float(rng.uniform(15, 45)), float(rng.uniform(5, 8.5)))
@@ -134,7 +136,8 @@ def intersection(rng: np.random.Generator) -> World:
 
     def maintain(t: float) -> None:
         IntersectionEnv._clear_vehicles(host)
-        IntersectionEnv._spawn_vehicle(host, spawn_probability=spawn_p)
+        for _ in range(spawns):
+            IntersectionEnv._spawn_vehicle(host, spawn_probability=min(1.0, spawn_p * traffic / spawns))
         for v in road.vehicles:
             dress(v, rng, JUNCTION_MAX_LENGTH)
 
@@ -154,7 +157,7 @@ ROUNDABOUT_EXITS = {"exr": "right", "nxr": "straight", "wxr": "left", "sxr": "u-
 ROUNDABOUT_ENTRIES = (("ser", "ses"), ("eer", "ees"), ("ner", "nes"), ("wer", "wes"))
 
 
-def roundabout(rng: np.random.Generator) -> World:
+def roundabout(rng: np.random.Generator, traffic: float = 1.0) -> World:
     """Two-lane roundabout (highway-env's). The ego enters from the south and takes one of the exits."""
     host = SimpleNamespace(np_random=rng, config={"show_trajectories": False,
                                                   "neighbour_vehicles_connected_lanes": True})
@@ -164,7 +167,7 @@ def roundabout(rng: np.random.Generator) -> World:
     npc_speed = (float(rng.uniform(6.5, 8.0)), float(rng.uniform(8.5, 11.0)))
     exits = list(ROUNDABOUT_EXITS)
     ring = [("se", "ex"), ("ex", "ee"), ("ee", "nx"), ("nx", "ne"), ("ne", "wx"), ("wx", "we"), ("we", "sx"), ("sx", "se")]
-    for _ in range(int(rng.integers(2, 7))):  # circulating traffic
+    for _ in range(round(int(rng.integers(2, 7)) * traffic)):  # circulating traffic
         edge = ring[int(rng.integers(len(ring)))]
         lane = (edge[0], edge[1], 1)  # outer lane: highway-env's inner-lane exits cut across it
         s = float(rng.uniform(0, road.network.get_lane(lane).length))
@@ -180,7 +183,7 @@ def roundabout(rng: np.random.Generator) -> World:
     def maintain(t: float) -> None:
         road.vehicles[:] = [v for v in road.vehicles if v is ego or not _left_map(v)]
         for entry in ROUNDABOUT_ENTRIES:
-            if rng.uniform() < spawn_p / 2:
+            if rng.uniform() < min(1.0, spawn_p / 2 * traffic):
                 lane = (entry[0], entry[1], 0)
                 s = float(rng.uniform(0, 30))
                 if _free(road, road.network.get_lane(lane).position(s, 0), 18):
@@ -206,11 +209,11 @@ def highway_road(lanes: int) -> RoadNetwork:
     return RoadNetwork.straight_road_network(lanes, length=HIGHWAY_LENGTH, speed_limit=30.0)
 
 
-def highway(rng: np.random.Generator) -> World:
+def highway(rng: np.random.Generator, traffic: float = 1.0) -> World:
     """Multi-lane motorway: the ego drives faster than the traffic, overtakes on the left and keeps right."""
     lanes = int(rng.choice(HIGHWAY_VARIANTS))
     road = Road(network=highway_road(lanes), np_random=rng, record_history=False)
-    density = float(rng.uniform(0.5, 1.3))
+    density = float(rng.uniform(0.5, 1.3)) * traffic
     base = float(rng.uniform(19.0, 25.0))
     ego_s = float(rng.uniform(150, 250))
     for lane_id in range(lanes):  # traffic from just behind the ego to where it can reach in 20 s
@@ -256,12 +259,12 @@ def merge_road() -> tuple[RoadNetwork, np.ndarray]:
     return net, lbc.position(merge, 0)
 
 
-def merge(rng: np.random.Generator) -> World:
+def merge(rng: np.random.Generator, traffic: float = 1.0) -> World:
     """On-ramp merge: the ego accelerates on the ramp and merges into a gap of the main-road traffic."""
     net, merge_end = merge_road()
     road = Road(network=net, np_random=rng, record_history=False)
     road.objects.append(Obstacle(road, merge_end))
-    density = float(rng.uniform(0.5, 1.3))
+    density = float(rng.uniform(0.5, 1.3)) * traffic
     base = float(rng.uniform(18.0, 24.0))
     for lane_id in range(2):
         s = float(rng.uniform(0, 20))
@@ -310,8 +313,9 @@ def junction_edges(family: str, network: RoadNetwork) -> set[tuple[str, str]]:
     return set()
 
 
-def build_world(family: str, seed: int) -> World:
+def build_world(family: str, seed: int, traffic: float = 1.0) -> World:
+    """``traffic`` scales the family's traffic density (vehicle counts, spawn rates); 1 is the default mix."""
     if family not in BUILDERS:
         raise ValueError(f"unknown scenario family {family!r}; choose from {', '.join(FAMILIES)}")
-    return BUILDERS[family](np.random.default_rng(seed))
+    return BUILDERS[family](np.random.default_rng(seed), traffic)
 

@@ -70,6 +70,7 @@ class SceneJob:
     width: int
     height: int
     num_keyframes: int
+    traffic: float = 1.0
     location: str = ""
     tile: Tile | None = None
 
