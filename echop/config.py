@@ -47,6 +47,7 @@ class TrainConfig:
     seed: int = 0
     amp: str = "bf16"  # "bf16", "fp16" or "none"; autocast is used on GPU only
     max_steps: int = 0  # stop after this many optimizer steps (0: train all epochs)
+    subset: int = 0  # train on this many scored samples spread evenly over train_infos (0: all); overfitting checks
     save_every: int = 0  # also checkpoint every N steps (0: at epoch ends only)
     keep_last: int = 3
     max_nonfinite: int = 5  # consecutive non-finite losses before training stops
@@ -58,9 +59,42 @@ def preset(name: str) -> TrainConfig:
         return TrainConfig()
     if name == "tiny":
         model = tiny()
-        return TrainConfig(model=model, data=DataConfig(image_size=model.image_size), workers=0, amp="none",
-                           optim=OptimConfig(lr=2e-4, warmup_iters=10, epochs=2, ema_decay=0.99))  # short CPU runs
+        return TrainConfig(model=model, data=DataConfig(image_size=model.image_size, wrap_yaw_delta=True), workers=0,
+                           amp="none", optim=OptimConfig(lr=1e-4, warmup_iters=10, epochs=3, ema_decay=0.99))  # short CPU runs
     raise ConfigError(f"unknown preset {name!r}; choose from paper, tiny")
+
+
+# Settings in which the ``tiny`` preset departs from SSR and the paper (whose values the ``paper`` preset keeps),
+# and why: docs/why_the_planner_did_not_learn.md measures each one.
+SHORT_BUDGET = {
+    "model.traj_norm": "the waypoint head regresses offsets standardised per command and step (training-set "
+                       "statistics), so each mode starts at its command's mean; in metres it starts near 0 and Adam "
+                       "needs thousands of steps before the modes turn apart",
+    "model.can_bus_norm": "can_bus is standardised before can_bus_mlp, whose closing LayerNorm otherwise divides out "
+                          "the ego's speed (doubling the motion moved the initial plan by 0.03 m)",
+    "model.world_model_grad": "the BEV losses train the world model and the echo pass but send no gradient into the "
+                              "encoder and the planned trajectory through the world model's inputs; at full strength "
+                              "they are ~350x L_traj's gradient and collapse the BEV in ~200 steps",
+    "data.wrap_yaw_delta": "the can_bus yaw delta is wrapped into [-180, 180) deg; as released it jumps by 360 deg "
+                           "when the heading crosses 0, which would swamp can_bus_norm's statistics",
+}
+
+
+def get(cfg, path: str):
+    """``cfg.a.b`` for ``path`` = ``"a.b"``."""
+    for key in path.split("."):
+        cfg = getattr(cfg, key)
+    return cfg
+
+
+def departures(cfg: TrainConfig) -> list[dict]:
+    """The ``SHORT_BUDGET`` settings of ``cfg`` that differ from the paper's: key, value, faithful value, why.
+    The ego-status MLP uses none of them."""
+    if cfg.planner != "echop":
+        return []
+    faithful = TrainConfig()
+    return [{"key": k, "value": get(cfg, k), "faithful": get(faithful, k), "why": why}
+            for k, why in SHORT_BUDGET.items() if get(cfg, k) != get(faithful, k)]
 
 
 NESTED = {"model": ModelConfig, "data": DataConfig, "optim": OptimConfig, "backbone": BackboneConfig, "loss": LossWeights}

@@ -24,7 +24,7 @@ from torch.utils.data import DataLoader, DistributedSampler, Sampler
 from . import __version__
 from .config import TrainConfig, from_dict
 from .errors import EchopError, InputError
-from .data.dataset import PlanningDataset, SkippedSamples, collate
+from .data.dataset import PlanningDataset, SkippedSamples, collate, subset_indices
 from .data.infos import load_infos
 from .model.echop import EchoP
 from .model.ego_mlp import EgoStatusMLP
@@ -112,6 +112,25 @@ def load_model(checkpoint: str | Path, weights: str = "ema") -> tuple[nn.Module,
     return model.eval(), cfg
 
 
+def set_training_stats(model: EchoP, dataset: PlanningDataset) -> None:
+    """The normalising statistics that ``model.traj_norm`` and ``model.can_bus_norm`` ask for, from the
+    training samples: GT offsets per command and step, and the current frame's can_bus (as the training
+    queue makes it)."""
+    from .model.planner import offset_stats
+
+    infos = [dataset.infos[i] for i in dataset.indices]
+    if model.cfg.traj_norm:
+        model.decoder.set_offset_stats(*offset_stats([i["gt_ego_fut_trajs"] for i in infos], [i["gt_ego_fut_masks"] for i in infos],
+                                                     [int(np.argmax(i["gt_ego_fut_cmd"])) for i in infos]))
+    if model.cfg.can_bus_norm:
+        rng = np.random.default_rng(0)
+        cans = torch.tensor(np.stack([dataset.queue_can_bus(dataset.queue_indices(i, rng))[-1] for i in dataset.indices]))
+        model.encoder.set_can_bus_stats(cans.mean(0).float(), cans.std(0).clamp(min=MIN_CAN_BUS_STD).float())
+
+
+MIN_CAN_BUS_STD = 1e-2  # floor for entries that barely vary in the training set (z, roll, pitch)
+
+
 def param_groups(model: nn.Module, cfg: TrainConfig) -> list[dict]:
     backbone = [p for p in model.backbone.parameters() if p.requires_grad] if hasattr(model, "backbone") else []
     ids = {id(p) for p in backbone}
@@ -140,7 +159,11 @@ def train(cfg: TrainConfig, resume: str | None = None, log=print) -> dict:
             raise CheckpointError(f"checkpoint {resume} was trained with another model config; "
                                   f"resume with the config saved inside it (see {Path(resume).parent.parent}/config.json)")
     random.seed(cfg.seed), np.random.seed(cfg.seed), torch.manual_seed(cfg.seed)
+    infos, _ = load_infos(cfg.train_infos)
+    dataset = PlanningDataset(infos, cfg.data, train=True, seed=cfg.seed, indices=subset_indices(infos, cfg.subset))
     model = build_model(cfg).to(device)
+    if isinstance(model, EchoP):  # normalising statistics of a fresh run (a resumed one loads them with the weights)
+        set_training_stats(model, dataset)
     ema = build_model(cfg).to(device).eval()
     ema.load_state_dict(model.state_dict())
     for p in ema.parameters():
@@ -148,8 +171,6 @@ def train(cfg: TrainConfig, resume: str | None = None, log=print) -> dict:
     opt = torch.optim.AdamW(param_groups(model, cfg), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
     use_amp = device.type == "cuda" and cfg.amp != "none"
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp and cfg.amp == "fp16")
-    infos, _ = load_infos(cfg.train_infos)
-    dataset = PlanningDataset(infos, cfg.data, train=True, seed=cfg.seed)
     step, epoch, in_epoch, best = 0, 0, 0, math.inf
     if state is not None:
         model.load_state_dict(state["model"]), ema.load_state_dict(state["ema"]), opt.load_state_dict(state["optimizer"])

@@ -221,3 +221,18 @@ def test_bad_dataroots_versions_and_info_files(tiny_dataset, infos, tmp_path):
     official_train = set(create_splits_scenes()["train"])
     names = [s["name"] for s in summary["scenes"]]
     assert splits == {"train": [n for n in names if n in official_train], "val": [n for n in names if n not in official_train]}
+
+
+def _pose_info(yaw_deg: float, x: float, scene: str = "s", frame: int = 0) -> dict:
+    """The fields ``queue_can_bus`` reads: a pose heading ``yaw_deg`` at (x, 0) and a zero CAN-bus record."""
+    return {"can_bus": np.zeros(18), "ego2global_translation": [x, 0.0, 0.0], "scene_token": scene, "frame_idx": frame,
+            "ego2global_rotation": list(Quaternion(axis=[0, 0, 1], degrees=yaw_deg).elements)}
+
+
+def test_can_bus_yaw_delta_across_heading_zero():
+    infos = [_pose_info(359.0, 0.0, frame=0), _pose_info(1.0, 4.0, frame=1)]  # turning left through 0 deg
+    released = PlanningDataset(infos, DataConfig(), train=False).queue_can_bus([0, 1])
+    wrapped = PlanningDataset(infos, DataConfig(wrap_yaw_delta=True), train=False).queue_can_bus([0, 1])
+    assert released[1, 17] == pytest.approx(-358.0) and wrapped[1, 17] == pytest.approx(2.0)  # BEVFormer's jump / the turn
+    assert released[0, 17] == wrapped[0, 17] == 0.0 and released[1, 0] == pytest.approx(4.0)  # first frame: no motion
+    assert np.allclose(np.delete(released, 17, axis=1), np.delete(wrapped, 17, axis=1))  # nothing else changes

@@ -26,7 +26,7 @@ def test_tiny_shapes_losses_and_batch_size():
     model = build("tiny").train()
     out = model(make_batch(model.cfg, B=3))
     assert out["trajs"].shape == (3, 3, 6, 2) and out["traj"].shape == (3, 6, 2)
-    assert out["bev"].shape == (3, 16 * 16, 32)
+    assert out["bev"].shape == (3, 16 * 16, 128)
     assert set(out["losses"]) == {"traj", "futbev", "curbev", "total"}
     w = model.cfg.loss
     expect = w.traj * out["losses"]["traj"] + w.futbev * out["losses"]["futbev"] + w.curbev * out["losses"]["curbev"]
@@ -119,3 +119,81 @@ def test_info_command(capsys):
     assert info["params_training_only"] > 0 and info["params_inference"] > info["params_training_only"]
     assert info["model"]["cfc"] is True
     assert cli.main(["info", "--config", "huge"]) == 2 and "unknown config" in capsys.readouterr().err
+
+
+def test_offset_stats_per_command_and_step_by_hand():
+    from echop.model.planner import MIN_OFFSET_STD, offset_stats
+
+    trajs = torch.zeros(4, 6, 2)
+    trajs[0, :, 0], trajs[1, :, 0] = 1.0, 3.0  # two right turns: x offsets 1 and 3 at every step
+    trajs[2:, :, 1] = torch.tensor([[4.0], [6.0]])  # two straight drives: y offsets 4 and 6
+    masks = torch.ones(4, 6)
+    masks[1, 5] = 0  # the second right turn has no last step
+    mean, std = offset_stats(trajs, masks, [0, 0, 2, 2])
+    assert mean.shape == std.shape == (3, 6, 2)
+    torch.testing.assert_close(mean[0, 0], torch.tensor([2.0, 0.0]))
+    torch.testing.assert_close(std[0, 0], torch.tensor([2**0.5, MIN_OFFSET_STD]))  # sample std, floored
+    torch.testing.assert_close(mean[2, 3], torch.tensor([0.0, 5.0]))
+    # one right turn left at step 5 and no left turn at all: both take every command's statistics there
+    torch.testing.assert_close(mean[0, 5], torch.tensor([1 / 3, 10 / 3]))  # samples 0, 2, 3
+    torch.testing.assert_close(mean[1, 2], trajs[:, 2].mean(0))
+
+
+def test_normalised_head_starts_each_mode_at_its_commands_mean():
+    torch.manual_seed(0)
+    model = build("tiny", traj_norm=True).eval()
+    mean = torch.tensor([[1.0, 4.0], [-1.0, 4.0], [0.0, 6.0]])[:, None].expand(3, 6, 2)
+    model.decoder.set_offset_stats(mean, torch.full((3, 6, 2), 1e-4))  # spreads ~0: the output is the mean
+    with torch.no_grad():
+        trajs = model(make_batch(model.cfg, B=2))["trajs"]
+    torch.testing.assert_close(trajs, mean[None].expand(2, 3, 6, 2), atol=1e-2, rtol=0)
+    assert "decoder.offset_mean" in model.state_dict() and "decoder.offset_mean" not in build("tiny", traj_norm=False).state_dict()
+
+
+def test_world_model_grad_scales_what_the_bev_losses_send_into_the_trunk():
+    def grads(scale):
+        torch.manual_seed(0)
+        model = build("tiny", world_model_grad=scale, cfc=False).train()
+        torch.nn.init.normal_(model.world.mln.gamma.weight, std=1e-2)  # let the trajectory matter to MLN
+        loss = model(make_batch(model.cfg))["losses"]["futbev"]
+        trunk = [*model.encoder.parameters(), *model.scene.parameters(), *model.decoder.parameters()]
+        g = torch.autograd.grad(loss, trunk + list(model.world.parameters()), allow_unused=True)
+        flat = lambda gs: torch.cat([x.flatten() for x in gs if x is not None]) if any(x is not None for x in gs) else torch.zeros(1)
+        return flat(g[: len(trunk)]), flat(g[len(trunk):]), float(loss.detach())
+
+    trunk1, world1, loss1 = grads(1.0)
+    trunk_h, world_h, loss_h = grads(0.25)
+    trunk0, world0, loss0 = grads(0.0)
+    assert loss1 == loss_h == loss0  # the forward pass is unchanged
+    torch.testing.assert_close(trunk_h, 0.25 * trunk1)  # a quarter of the gradient reaches the trunk
+    assert float(trunk0.abs().sum()) == 0 and float(trunk1.abs().sum()) > 0
+    torch.testing.assert_close(world0, world1)  # the world model itself trains the same
+
+
+def test_training_statistics_normalise_can_bus_and_trajectories(infos):
+    """set_training_stats: can_bus mean/std of the training samples' current frames, GT offsets per command
+    and step; the encoder then embeds the standardised can_bus."""
+    import numpy as np
+
+    from echop.data.dataset import DataConfig, PlanningDataset
+    from echop.model.planner import offset_stats
+    from echop.train import MIN_CAN_BUS_STD, set_training_stats
+
+    train_infos = infos[0]
+    dataset = PlanningDataset(train_infos, DataConfig(image_size=(128, 64), wrap_yaw_delta=True), train=True)
+    torch.manual_seed(0)
+    model = build("tiny")
+    set_training_stats(model, dataset)
+    rng = np.random.default_rng(0)
+    cans = torch.tensor(np.stack([dataset.queue_can_bus(dataset.queue_indices(i, rng))[-1] for i in range(len(train_infos))]))
+    torch.testing.assert_close(model.encoder.can_bus_mean, cans.mean(0).float())
+    torch.testing.assert_close(model.encoder.can_bus_std, cans.std(0).clamp(min=MIN_CAN_BUS_STD).float())
+    assert float(cans[:, 13].std()) > 1.0  # the forward speed varies, and is standardised by its own spread
+    mean, std = offset_stats([i["gt_ego_fut_trajs"] for i in train_infos], [i["gt_ego_fut_masks"] for i in train_infos],
+                             [int(np.argmax(i["gt_ego_fut_cmd"])) for i in train_infos])
+    torch.testing.assert_close(model.decoder.offset_mean, mean)
+    torch.testing.assert_close(model.decoder.offset_std, std)
+    x = cans[:4].float()
+    with torch.no_grad():
+        torch.testing.assert_close(model.encoder.can_bus_embedding(x),
+                                   model.encoder.can_bus_mlp((x - model.encoder.can_bus_mean) / model.encoder.can_bus_std))

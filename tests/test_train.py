@@ -36,7 +36,7 @@ def test_resume_is_exact(train_infos, tmp_path):
         assert torch.equal(a["model"][k], b["model"][k]), k
     for k in a["ema"]:
         assert torch.equal(a["ema"][k], b["ema"][k]), k
-    assert a["config"]["model"]["dim"] == 32  # the config travels inside the checkpoint
+    assert a["config"]["model"]["dim"] == 128  # the config travels inside the checkpoint
 
 
 def test_bad_checkpoints(train_infos, tmp_path):

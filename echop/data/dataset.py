@@ -82,6 +82,7 @@ class DataConfig:
     grid_mask: bool = True  # training only, current frame only
     grid_mask_prob: float = 0.7
     on_corrupt: str = "fail"  # "fail": raise; "skip": drop the sample from its batch and count it
+    wrap_yaw_delta: bool = False  # wrap the can_bus yaw delta [17] into [-180, 180) deg (False: BEVFormer's jumps)
 
     def __post_init__(self):
         if self.on_corrupt not in ("fail", "skip"):
@@ -129,8 +130,11 @@ def absolute_can_bus(info: dict) -> np.ndarray:
 class PlanningDataset(Dataset):
     """Planning samples from a list of infos (see ``infos.load_infos``)."""
 
-    def __init__(self, infos: list[dict], cfg: DataConfig, train: bool, seed: int = 0):
+    def __init__(self, infos: list[dict], cfg: DataConfig, train: bool, seed: int = 0, indices: list[int] | None = None):
+        """``indices``: the infos that are samples (default all); the others still serve as their history
+        and future frames."""
         self.infos = infos
+        self.indices = list(range(len(infos))) if indices is None else list(indices)
         self.cfg = cfg
         self.train = train
         self.seed = seed
@@ -139,7 +143,7 @@ class PlanningDataset(Dataset):
         self.std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
 
     def __len__(self) -> int:
-        return len(self.infos)
+        return len(self.indices)
 
     def set_epoch(self, epoch: int) -> None:
         """Augmentation randomness is a function of (seed, epoch, index): reproducible with any workers."""
@@ -169,6 +173,19 @@ class PlanningDataset(Dataset):
             return j
         return None
 
+    def queue_can_bus(self, queue: list[int]) -> np.ndarray:
+        """[Q, 18] can_bus of the queue frames with BEVFormer's temporal deltas (spec 3.5): translation [0:3]
+        and yaw in degrees [17] relative to the previous queue frame, zero for the first. ``wrap_yaw_delta``
+        wraps [17] into [-180, 180) (as released it jumps by 360 where the heading crosses 0)."""
+        cans = np.stack([absolute_can_bus(self.infos[i]) for i in queue])
+        deltas = cans.copy()
+        deltas[0, :3], deltas[0, 17] = 0.0, 0.0
+        deltas[1:, :3] -= cans[:-1, :3]
+        deltas[1:, 17] -= cans[:-1, 17]
+        if self.cfg.wrap_yaw_delta:
+            deltas[:, 17] = (deltas[:, 17] + 180.0) % 360.0 - 180.0
+        return deltas
+
     # ---------------------------------------------------------------------------------- images
     def _load_images(self, info: dict, rng: np.random.Generator | None, sample_token: str) -> tuple[torch.Tensor, torch.Tensor]:
         W, H = self.cfg.image_size
@@ -196,7 +213,8 @@ class PlanningDataset(Dataset):
         return imgs, torch.from_numpy(l2i).float()
 
     # ---------------------------------------------------------------------------------- item
-    def __getitem__(self, index: int) -> PlanningSample | dict:
+    def __getitem__(self, k: int) -> PlanningSample | dict:
+        index = self.indices[k]
         rng = np.random.default_rng([self.seed, self.epoch, index])
         try:
             return self._item(index, rng)
@@ -208,31 +226,23 @@ class PlanningDataset(Dataset):
     def _item(self, index: int, rng: np.random.Generator) -> PlanningSample:
         info = self.infos[index]
         queue = self.queue_indices(index, rng)
-        imgs, l2is, cans, prev_exists = [], [], [], []
-        prev_can = None
+        imgs, l2is = [], []
         for q, i in enumerate(queue):
             current = q == len(queue) - 1
             aug = rng if (self.train and self.cfg.photometric and current) else None
             img, l2i = self._load_images(self.infos[i], aug, info["token"])
             if current and self.train and self.cfg.grid_mask and rng.uniform() < self.cfg.grid_mask_prob:
                 img = grid_mask(img, rng)
-            can = absolute_can_bus(self.infos[i])
-            delta = can.copy()
-            if prev_can is None:
-                delta[:3], delta[17] = 0.0, 0.0
-            else:
-                delta[:3] -= prev_can[:3]
-                delta[17] -= prev_can[17]
-            prev_exists.append(prev_can is not None)
-            prev_can = can
-            imgs.append(img), l2is.append(l2i), cans.append(delta)
+            imgs.append(img), l2is.append(l2i)
+        cans = self.queue_can_bus(queue)
+        prev_exists = [q > 0 for q in range(len(queue))]
         j = self.future_index(index)
         f_img, f_l2i = (imgs[-1], l2is[-1]) if j is None else self._load_images(self.infos[j], None, info["token"])
         f_can = absolute_can_bus(self.infos[index if j is None else j])
         f_can[:3], f_can[17] = 0.0, 0.0
         return PlanningSample(**{
             "img": torch.stack(imgs), "lidar2img": torch.stack(l2is),
-            "can_bus": torch.from_numpy(np.stack(cans)).float(), "prev_exists": torch.tensor(prev_exists),
+            "can_bus": torch.from_numpy(cans).float(), "prev_exists": torch.tensor(prev_exists),
             "future_img": f_img, "future_lidar2img": f_l2i, "future_can_bus": torch.from_numpy(f_can).float(),
             "future_valid": torch.tensor(j is not None),
             "ego_fut_trajs": torch.as_tensor(info["gt_ego_fut_trajs"], dtype=torch.float32),
@@ -243,6 +253,18 @@ class PlanningDataset(Dataset):
             "fut_valid_flag": torch.tensor(bool(info["fut_valid_flag"])),
             "token": info["token"], "scene_token": info["scene_token"], "queue": queue, "future_index": j,
         })
+
+
+def subset_indices(infos: list[dict], size: int) -> list[int]:
+    """All info indices when ``size`` is 0; else ``size`` of the samples with a complete future (those that
+    are scored), spread evenly over the infos: the samples of an overfitting check, the same for training
+    and evaluation."""
+    if size <= 0:
+        return list(range(len(infos)))
+    scored = [i for i, info in enumerate(infos) if info["fut_valid_flag"]]
+    if size >= len(scored):
+        return scored
+    return [scored[int(k)] for k in np.linspace(0, len(scored) - 1, size).round()]
 
 
 def collate(batch: list[dict]) -> dict:

@@ -1,7 +1,7 @@
 """Image backbone: a torchvision ResNet whose C5 feeds a one-level FPN (SSR's configuration).
 
-Frozen as in SSR (spec architecture.md section 3): the stem and layer1 get no gradient, and every
-BatchNorm is frozen (no gradient, always evaluation statistics).
+Frozen as in SSR (spec architecture.md section 3): the stem and layer1 get no gradient (``frozen_stages``
+= 1), and every BatchNorm is frozen (no gradient, always evaluation statistics).
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ class BackboneConfig:
     depth: int = 50  # ResNet-18/34/50/101
     out_channels: int = 256
     pretrained: str | None = None  # path to a torchvision ImageNet state dict, e.g. resnet50-19c8e357.pth
+    frozen_stages: int = 1  # stem + the first N ResNet stages get no gradient (mmdet's knob; SSR: 1, all 4: only the FPN trains)
 
 
 class Backbone(nn.Module):
@@ -51,7 +52,9 @@ class Backbone(nn.Module):
         for conv in (self.lateral, self.fpn):
             nn.init.xavier_uniform_(conv.weight)
             nn.init.zeros_(conv.bias)
-        for module in (self.stem, self.layers[0]):
+        if not 0 <= cfg.frozen_stages <= 4:
+            raise ValueError(f"backbone.frozen_stages must be 0..4, got {cfg.frozen_stages}")
+        for module in (self.stem, *self.layers[: cfg.frozen_stages]):
             for p in module.parameters():
                 p.requires_grad_(False)
         for m in self.modules():

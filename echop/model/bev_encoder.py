@@ -130,7 +130,11 @@ class BEVEncoder(nn.Module):
 
     def __init__(self, dim: int, bev_h: int, bev_w: int, pc_range: tuple, layers: int, heads: int, ffn: int,
                  tsa_points: int, sca_points: int, num_z: int, num_cams: int, dropout: float = 0.1,
-                 select_visible: bool = True, shift_both: bool = True):
+                 select_visible: bool = True, shift_both: bool = True, can_bus_norm: bool = False):
+        """``can_bus_norm``: standardise the 18 can_bus entries by the training set's mean and standard
+        deviation (buffers ``can_bus_mean``/``can_bus_std``, set by :meth:`set_can_bus_stats`) before
+        ``can_bus_mlp``. As released (False) the raw values go in; the MLP's closing LayerNorm then divides
+        out the common scale of the motion entries, so that the embedding hardly changes with speed."""
         super().__init__()
         self.dim, self.bev_h, self.bev_w, self.pc_range, self.num_z = dim, bev_h, bev_w, pc_range, num_z
         self.bev_embedding = nn.Parameter(torch.randn(bev_h * bev_w, dim))
@@ -139,10 +143,26 @@ class BEVEncoder(nn.Module):
         self.cams_embeds = nn.Parameter(torch.randn(num_cams, dim))
         self.level_embed = nn.Parameter(torch.randn(dim))
         self.can_bus_mlp = nn.Sequential(nn.Linear(18, dim // 2), nn.ReLU(), nn.Linear(dim // 2, dim), nn.ReLU(), nn.LayerNorm(dim))
+        self.can_bus_norm = can_bus_norm
+        if can_bus_norm:
+            self.register_buffer("can_bus_mean", torch.zeros(18))
+            self.register_buffer("can_bus_std", torch.ones(18))
         self.layers = nn.ModuleList(EncoderLayer(dim, heads, ffn, tsa_points, sca_points, num_z, dropout, select_visible,
                                                  shift_both) for _ in range(layers))
         i, j = torch.meshgrid(torch.arange(bev_h), torch.arange(bev_w), indexing="ij")
         self.register_buffer("ref_2d", torch.stack([(j.flatten() + 0.5) / bev_w, (i.flatten() + 0.5) / bev_h], -1), persistent=False)
+
+    def set_can_bus_stats(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Per-entry mean and standard deviation [18] of the training set's can_bus (``can_bus_norm``)."""
+        if not self.can_bus_norm:
+            raise ValueError("set_can_bus_stats needs an encoder built with can_bus_norm=True (model.can_bus_norm)")
+        self.can_bus_mean.copy_(mean), self.can_bus_std.copy_(std)
+
+    def can_bus_embedding(self, can_bus: torch.Tensor) -> torch.Tensor:
+        """[B, 18] -> [B, C], added to every BEV query."""
+        if self.can_bus_norm:
+            can_bus = (can_bus - self.can_bus_mean) / self.can_bus_std
+        return self.can_bus_mlp(can_bus)
 
     def positional(self) -> torch.Tensor:
         """[HW, C]: concat(col_embed[j], row_embed[i]) for cell (i, j)."""
@@ -169,7 +189,7 @@ class BEVEncoder(nn.Module):
         image_hw: padded input size. Returns the BEV [B, HW, C]."""
         B = feats.shape[0]
         feats = feats + (self.cams_embeds[None, :, :, None, None] + self.level_embed[None, None, :, None, None])
-        query = self.bev_embedding[None].expand(B, -1, -1) + self.can_bus_mlp(can_bus)[:, None]
+        query = self.bev_embedding[None].expand(B, -1, -1) + self.can_bus_embedding(can_bus)[:, None]
         pos = self.positional()[None].expand(B, -1, -1)
         ref_cam, visible = self.pillars_in_cameras(lidar2img, image_hw)
         shift = self.ego_shift(can_bus)

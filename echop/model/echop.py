@@ -59,6 +59,11 @@ class ModelConfig:
     echo_new_waypoint_queries: bool = True  # paper: "a new set of waypoint queries"; decoder shared
     echo_shared_world_model: bool = True  # the echo pass reuses MLN + self-attention + TokenFuser
     tokenlearner_faithful_view: bool = False  # SSR's raw-view quirk (for checkpoint parity)
+    # Learning on short budgets (docs/why_the_planner_did_not_learn.md); the defaults are SSR's and the paper's.
+    traj_norm: bool = False  # regress offsets standardised by the training set's statistics (False: metres, as SSR)
+    can_bus_norm: bool = False  # standardise can_bus by the training set's statistics (False: raw, as BEVFormer)
+    world_model_grad: float = 1.0  # share of the BEV losses' gradient that reaches the planner and the encoder
+    # through the world model's inputs (S_t, the trajectory, B_t): 1 = SSR/EchoP as released, 0 = stop-gradient
     loss: LossWeights = field(default_factory=LossWeights)
 
     @property
@@ -73,10 +78,14 @@ def paper() -> ModelConfig:
 
 
 def tiny() -> ModelConfig:
-    """A CPU-sized model for tests and the demo."""
-    return ModelConfig(backbone=BackboneConfig(depth=18, out_channels=32), image_size=(160, 90), dim=32, heads=4, ffn=64,
-                       bev_h=16, bev_w=16, encoder_layers=1, tsa_points=2, sca_points=4, pillar_heights=2,
-                       num_tokens=8, latent_layers=1, world_model_layers=1, dropout=0.0)
+    """A CPU-sized model for tests and the demo: ResNet-18 frozen (only the FPN trains), 128x64 images, a
+    16x16 BEV, one layer per stage. 128 channels keep the ego status that can_bus_mlp's random features
+    pass on at initialisation (with 32, a linear readout of its output loses 40 % more). The short-budget
+    flags (``config.SHORT_BUDGET``) are on; the paper preset keeps them off."""
+    return ModelConfig(backbone=BackboneConfig(depth=18, out_channels=128, frozen_stages=4), image_size=(128, 64), dim=128,
+                       heads=4, ffn=256, bev_h=16, bev_w=16, encoder_layers=1, tsa_points=2, sca_points=4, pillar_heights=2,
+                       num_tokens=8, latent_layers=1, world_model_layers=1, dropout=0.0,
+                       traj_norm=True, can_bus_norm=True, world_model_grad=0.0)
 
 
 PRESETS = {"paper": paper, "tiny": tiny}
@@ -92,11 +101,11 @@ class EchoP(nn.Module):
         self.backbone = Backbone(cfg.backbone)
         self.encoder = BEVEncoder(cfg.dim, cfg.bev_h, cfg.bev_w, cfg.pc_range, cfg.encoder_layers, cfg.heads, cfg.ffn,
                                   cfg.tsa_points, cfg.sca_points, cfg.pillar_heights, cfg.num_cams, cfg.dropout,
-                                  cfg.select_visible, cfg.tsa_shift_both)
+                                  cfg.select_visible, cfg.tsa_shift_both, cfg.can_bus_norm)
         self.scene = SceneEncoder(cfg.dim, cfg.heads, cfg.ffn, cfg.num_tokens, cfg.latent_layers, cfg.num_commands,
                                   cfg.tokenlearner_faithful_view)
         self.waypoints = WaypointQueries(cfg.dim, cfg.num_commands, cfg.steps)
-        self.decoder = WaypointDecoder(cfg.dim, cfg.heads, cfg.ffn, cfg.num_commands, cfg.steps)
+        self.decoder = WaypointDecoder(cfg.dim, cfg.heads, cfg.ffn, cfg.num_commands, cfg.steps, cfg.traj_norm)
         # Training only: the world model (SSR) and, for EchoP, the echo pass's own parts.
         self.world = WorldModel(cfg.dim, cfg.heads, cfg.ffn, cfg.num_tokens, cfg.steps, cfg.world_model_layers)
         self.echo_waypoints = WaypointQueries(cfg.dim, cfg.num_commands, cfg.steps) if cfg.echo_new_waypoint_queries else None
@@ -153,7 +162,8 @@ class EchoP(nn.Module):
             return out  # inference is the plain forward pass
 
         # Current -> Future: the world model predicts B_{t+1} from the planned trajectory.
-        fut_pred = self.world(s, traj, original=bev)
+        g = self.cfg.world_model_grad
+        fut_pred = self.world(scale_grad(s, g), scale_grad(traj, g), original=scale_grad(bev, g))
         fut_target = self.future_bev_target(batch["future_img"], batch["future_lidar2img"], batch["future_can_bus"])
         w = self.cfg.loss
         losses = {"traj": trajectory_loss(trajs, batch["ego_fut_trajs"], cmd, batch["ego_fut_masks"]),
@@ -190,6 +200,13 @@ class EchoP(nn.Module):
                             for p in getattr(self, name).parameters())
         total = sum(p.numel() for p in self.parameters())
         return {"params_inference": total - training_only, "params_training_only": training_only, "params_total": total}
+
+
+def scale_grad(x: torch.Tensor, scale: float) -> torch.Tensor:
+    """``x`` in the forward pass; its gradient multiplied by ``scale`` in the backward pass (0: detached)."""
+    if scale == 1.0:
+        return x
+    return x.detach() if scale == 0.0 else x * scale + x.detach() * (1.0 - scale)
 
 
 def _masked_mse(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
