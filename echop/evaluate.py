@@ -1,7 +1,8 @@
 """``echop eval``: run a checkpoint on the val split, write ``predictions.npz`` (the ``score`` format) and
 ``metrics.json``, print the open-loop table (both protocols), a per-command breakdown, the temporal
-consistency L_curbev, the BEV's spread across samples (a collapse diagnostic), and the constant-velocity
-baseline scored the same way.
+consistency L_curbev, the BEV's spread across samples (a collapse diagnostic), whether the plan varies
+with the input and follows the command (``plan``), and two references scored the same way: constant
+velocity, and the per-command mean GT plan (the best plan that uses nothing but the command).
 
 Agents in the occupancy follow VAD's test pipeline (spec metrics.md section 3.2): GT boxes of the current
 keyframe with at least one LiDAR point, centre inside the pc_range window (|x| < 15 m, |y| < 30 m) and of a
@@ -17,7 +18,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from .data.dataset import PlanningDataset, collate
+from .data.dataset import PlanningDataset, collate, subset_indices
 from .data.infos import NAME_MAPPING, PC_RANGE, load_infos
 from .labels import COMMANDS
 from .metrics import aggregate, markdown_table, per_step
@@ -48,6 +49,36 @@ def constant_velocity(info: dict) -> np.ndarray:
     return v[None] * np.arange(1, 7)[:, None]
 
 
+def command_mean_plans(gt: np.ndarray, valid: np.ndarray, cmds: np.ndarray) -> np.ndarray:
+    """[N, 6, 2]: each sample gets the mean GT plan of the scored samples with its command. A reference,
+    not a method (it reads the scored GT): the best a plan can do that uses nothing but the command."""
+    out = np.zeros_like(gt)
+    for k in np.unique(cmds):
+        sel = cmds == k
+        out[sel] = gt[sel & valid].mean(0) if (sel & valid).any() else 0.0
+    return out
+
+
+def plan_diagnostics(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, cmds: np.ndarray) -> dict:
+    """Does the plan use its input? From cumulative positions pred, gt [N, 6, 2] (lidar frame, x right,
+    y forward), the validity [N] and the command indices [N]:
+
+    * ``spread``: the standard deviation of the planned final position across samples over the GT's
+      (2-D, the square root of the trace of the covariance); 0 for a plan that ignores its input;
+    * ``spread_forward``: the same for the forward coordinate y alone;
+    * ``final_x``: per command, the mean final lateral position of the plan and of the GT (a plan that
+      follows the command ends right, x > 0, for ``right`` and left, x < 0, for ``left``)."""
+    p, g, c = pred[valid, -1], gt[valid, -1], cmds[valid]
+    out = {"spread": float(np.sqrt(p.var(0).sum() / max(g.var(0).sum(), 1e-12))) if len(p) > 1 else float("nan"),
+           "spread_forward": float(p[:, 1].std() / max(g[:, 1].std(), 1e-12)) if len(p) > 1 else float("nan"),
+           "final_x": {}}
+    for k, name in enumerate(COMMANDS):
+        sel = c == k
+        out["final_x"][name] = {"samples": int(sel.sum()), "plan": float(p[sel, 0].mean()) if sel.any() else None,
+                                "gt": float(g[sel, 0].mean()) if sel.any() else None}
+    return out
+
+
 def bev_spread(total: torch.Tensor, total_sq: torch.Tensor, n: int) -> float:
     """How much the BEV varies between samples: the per-element standard deviation across samples, averaged
     over cells and channels, relative to the elements' RMS. 0 means every sample gets the same BEV (the
@@ -58,12 +89,16 @@ def bev_spread(total: torch.Tensor, total_sq: torch.Tensor, n: int) -> float:
 
 
 def evaluate(checkpoint: str, infos_path: str | None, out_dir: str, weights: str = "ema", max_samples: int = 0,
-             log=print) -> dict:
+             subset: int = 0, log=print) -> dict:
+    """Score ``checkpoint`` on the infos (the first ``max_samples``; of those, ``subset`` samples spread
+    evenly, as ``echop train subset=N`` picks them)."""
     model, cfg = load_model(checkpoint, weights)
-    infos, _ = load_infos(infos_path or cfg.val_infos)
+    all_infos, _ = load_infos(infos_path or cfg.val_infos)
     if max_samples:
-        infos = infos[:max_samples]
-    ds = PlanningDataset(infos, cfg.data, train=False, seed=cfg.seed)
+        all_infos = all_infos[:max_samples]
+    indices = subset_indices(all_infos, subset)
+    infos = [all_infos[i] for i in indices]  # the scored samples
+    ds = PlanningDataset(all_infos, cfg.data, train=False, seed=cfg.seed, indices=indices)
     loader = DataLoader(ds, batch_size=1, shuffle=False, num_workers=cfg.workers, collate_fn=collate)
     preds, consistency, bev_sum, bev_sq = [], [], 0.0, 0.0
     from tqdm import tqdm
@@ -93,15 +128,20 @@ def evaluate(checkpoint: str, infos_path: str | None, out_dir: str, weights: str
     l2, col, valid = per_step(arrays)
     cmds = np.array([int(np.argmax(i["gt_ego_fut_cmd"])) for i in infos])
     baseline = dict(arrays, pred_traj=np.stack([constant_velocity(i) for i in infos]))
+    command_mean = dict(arrays, pred_traj=command_mean_plans(arrays["gt_traj"], valid, cmds))
     metrics = {"checkpoint": str(checkpoint), "weights": weights, "model": aggregate(l2, col, valid),
                "per_command": {c: aggregate(l2, col, valid & (cmds == k)) for k, c in enumerate(COMMANDS)},
                "constant_velocity": aggregate(*per_step(baseline)),
+               "command_mean": aggregate(*per_step(command_mean)),
+               "plan": plan_diagnostics(arrays["pred_traj"], arrays["gt_traj"], valid, cmds),
                "L_curbev": float(np.mean(consistency)) if consistency else None,
                "bev_spread": bev_spread(bev_sum, bev_sq, len(consistency)) if consistency else None,
-               "num_infos": len(infos)}
+               "num_infos": len(infos),
+               "agents_per_keyframe": float(arrays["agent_fut_mask"][:, 0].sum(-1).mean()) if len(infos) else 0.0}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
     name = "ego-status MLP" if cfg.planner == "ego_mlp" else "EchoP" if cfg.model.cfc else "SSR"
-    table = markdown_table({name: metrics["model"], "constant velocity": metrics["constant_velocity"]})
+    table = markdown_table({name: metrics["model"], "constant velocity": metrics["constant_velocity"],
+                            "per-command GT mean (reference)": metrics["command_mean"]})
     log(table)
     log(markdown_table({f"command {c}": m for c, m in metrics["per_command"].items() if m["num_samples"]}))
     if consistency:
