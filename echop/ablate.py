@@ -1,6 +1,7 @@
 """``echop ablate``: train and evaluate a list of configurations with the same budget and seed, and write
-one comparison table (``ablations.md`` + ``ablations.json``): CFC on/off, N_s 8/16, and the
-λ_futbev / λ_curbev grid of the paper's "Ablation for the loss weight" table."""
+one comparison table (``ablations.md`` + ``ablations.json``): CFC on/off, N_s 8/16, the
+λ_futbev / λ_curbev grid of the paper's "Ablation for the loss weight" table, and, for the ``tiny``
+preset, each short-budget setting (``config.SHORT_BUDGET``) set back to the paper's value."""
 
 from __future__ import annotations
 
@@ -18,6 +19,12 @@ ABLATIONS: dict[str, list[str]] = {
     "λ=(0.5, 0.5)": ["model.loss.futbev=0.5", "model.loss.curbev=0.5"],
     "λ=(0.1, 0.8)": ["model.loss.futbev=0.1", "model.loss.curbev=0.8"],
     "λ=(0.5, 0.1)": ["model.loss.futbev=0.5", "model.loss.curbev=0.1"],
+    "trajectory loss only": ["model.loss.futbev=0", "model.loss.curbev=0"],
+    "EchoP, traj_norm=false": ["model.traj_norm=false"],
+    "EchoP, can_bus_norm=false": ["model.can_bus_norm=false"],
+    "EchoP, world_model_grad=1": ["model.world_model_grad=1.0"],
+    "EchoP, the paper's settings": ["model.traj_norm=false", "model.can_bus_norm=false", "model.world_model_grad=1.0",
+                                    "data.wrap_yaw_delta=false"],
 }
 
 
@@ -37,12 +44,13 @@ def ablate(preset: str, out_dir: str, overrides: list[str], only: list[str] | No
         cfg = load(preset, None, [*overrides, *ABLATIONS[name], f"run_dir={run}"])
         summary = train(cfg, log=log)
         results[name] = evaluate(summary["last_checkpoint"], cfg.val_infos, str(run / "eval"), log=lambda *_: None)
-    lines = ["| configuration | L2 avg UniAD (m) | CR avg UniAD (%) | L2 avg VAD (m) | CR avg VAD (%) | L_curbev |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| configuration | L2 avg UniAD (m) | CR avg UniAD (%) | L2 avg VAD (m) | CR avg VAD (%) | L_curbev | "
+             "plan spread | final x right / left (m) | BEV spread |", "|---|---|---|---|---|---|---|---|---|"]
     for name, m in results.items():
-        u, v = m["model"]["uniad"], m["model"]["vad"]
+        u, v, p = m["model"]["uniad"], m["model"]["vad"], m["plan"]
+        turns = " / ".join("–" if p["final_x"][c]["plan"] is None else f"{p['final_x'][c]['plan']:+.2f}" for c in ("right", "left"))
         lines.append(f"| {name} | {u['L2']['avg']:.3f} | {u['CR']['avg']:.2f} | {v['L2']['avg']:.3f} | {v['CR']['avg']:.2f} "
-                     f"| {m['L_curbev']:.4f} |")
+                     f"| {m['L_curbev']:.4f} | {p['spread']:.2f} | {turns} | {m['bev_spread']:.3f} |")
     table = "\n".join(lines)
     (out / "ablations.md").write_text(table + "\n")
     (out / "ablations.json").write_text(json.dumps(results, indent=1))

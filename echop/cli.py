@@ -27,7 +27,7 @@ def _synth(args: argparse.Namespace) -> int:
     cfg = SynthConfig(out=args.out, scenes=args.scenes, seed=args.seed, keyframes=args.keyframes,
                       width=args.image_size[0], height=args.image_size[1],
                       families=tuple(f.strip() for f in args.families.split(",") if f.strip()),
-                      version=args.version, workers=args.workers, overwrite=args.overwrite)
+                      version=args.version, workers=args.workers, overwrite=args.overwrite, traffic=args.traffic)
     validate(cfg)  # before the progress bar, so a bad argument prints only its message
     bar = tqdm(total=cfg.scenes, unit="scene", desc="echop synth")
     summary = generate(cfg, progress=lambda s: (bar.update(1), bar.set_postfix_str(f"{s['name']} {s['family']}")))
@@ -95,7 +95,7 @@ def _train(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     from .evaluate import evaluate
 
-    evaluate(args.checkpoint, args.infos, args.out, args.weights, args.max_samples)
+    evaluate(args.checkpoint, args.infos, args.out, args.weights, args.max_samples, args.subset)
     return 0
 
 
@@ -118,15 +118,32 @@ def _viz(args: argparse.Namespace) -> int:
 def _demo(args: argparse.Namespace) -> int:
     from .demo import DemoConfig, demo
 
-    cfg = DemoConfig(data=args.data, out=args.out, scenes=args.scenes, synth_seed=args.synth_seed, epochs=args.epochs,
-                     seed=args.seed)
+    cfg = DemoConfig(data=args.data, out=args.out, scenes=args.scenes, synth_seed=args.synth_seed, traffic=args.traffic,
+                     epochs=args.epochs, seed=args.seed)
+    return _resumable("demo", lambda: demo(cfg))
+
+
+def _study(args: argparse.Namespace) -> int:
+    from .study import StudyConfig, study
+
+    try:
+        seeds = tuple(int(s) for s in args.seeds.split(","))
+    except ValueError:
+        raise InputError(f"--seeds must be comma-separated integers such as 0,1,2 (got {args.seeds!r})") from None
+    cfg = StudyConfig(data=args.data, out=args.out, scenes=args.scenes, synth_seed=args.synth_seed, traffic=args.traffic,
+                      seeds=seeds, epochs=args.epochs)
+    return _resumable("study", lambda: study(cfg))
+
+
+def _resumable(name: str, run) -> int:
+    """Run a staged job; Ctrl-C keeps what is finished and says how to continue."""
     t0 = time.time()
     try:
-        report = demo(cfg)
+        path = run()
     except KeyboardInterrupt:
-        print("\nechop demo: interrupted; everything finished so far is kept: run it again to continue", file=sys.stderr)
+        print(f"\nechop {name}: interrupted; everything finished so far is kept: run it again to continue", file=sys.stderr)
         return 130
-    print(f"report: {report} (this run of echop demo: {(time.time() - t0) / 60:.1f} min)")
+    print(f"report: {path} (this run of echop {name}: {(time.time() - t0) / 60:.1f} min)")
     return 0
 
 
@@ -158,6 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--families", default="intersection,roundabout,highway,merge",
                    help="comma-separated scenario families")
     p.add_argument("--version", default="v1.0-synth", help="table folder name, v1.0-<name>")
+    p.add_argument("--traffic", type=float, default=1.0, help="traffic density multiplier (0.1-5; 1 = the default mix)")
     p.add_argument("--workers", type=int, default=2, help="worker processes (the output does not depend on it)")
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
     p.set_defaults(func=_synth)
@@ -193,6 +211,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/eval", help="folder for predictions.npz and metrics.json")
     p.add_argument("--weights", choices=("ema", "raw"), default="ema")
     p.add_argument("--max-samples", type=int, default=0)
+    p.add_argument("--subset", type=int, default=0, help="score N samples spread evenly over the infos, the ones "
+                   "`echop train subset=N` trains on (an overfitting check: pass the training infos)")
     p.set_defaults(func=_eval)
 
     p = sub.add_parser("ablate", help="train + evaluate the ablation list and write one comparison table")
@@ -221,9 +241,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=d.out)
     p.add_argument("--scenes", type=int, default=d.scenes)
     p.add_argument("--synth-seed", type=int, default=d.synth_seed)
-    p.add_argument("--epochs", type=int, default=d.epochs, help="training epochs of each model (2: about 4 min each)")
-    p.add_argument("--seed", type=int, default=d.seed, help="training seed, the same for both models")
+    p.add_argument("--epochs", type=int, default=d.epochs, help="training epochs of each model (3: about 5 min per camera model)")
+    p.add_argument("--traffic", type=float, default=d.traffic, help="traffic density multiplier of the dataset")
+    p.add_argument("--seed", type=int, default=d.seed, help="training seed, the same for every model")
     p.set_defaults(func=_demo)
+
+    from .study import StudyConfig
+
+    st = StudyConfig()
+    p = sub.add_parser("study", help="the CFC ablation over seeds: SSR and EchoP trained per seed, mean ± std and "
+                                     "paired differences in one table")
+    p.add_argument("--data", default=st.data, help="dataset folder (generated once, reused while settings match)")
+    p.add_argument("--out", default=st.out)
+    p.add_argument("--scenes", type=int, default=st.scenes)
+    p.add_argument("--synth-seed", type=int, default=st.synth_seed)
+    p.add_argument("--traffic", type=float, default=st.traffic)
+    p.add_argument("--seeds", default=",".join(map(str, st.seeds)), help="training seeds, e.g. 0,1,2")
+    p.add_argument("--epochs", type=int, default=st.epochs, help="training epochs of each run")
+    p.set_defaults(func=_study)
 
     p = sub.add_parser("report", help="rewrite report.md from a demo's results.json (and the README's results block)")
     p.add_argument("--run", default="runs/demo")

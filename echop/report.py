@@ -7,7 +7,8 @@ table between the ``demo-results`` markers of the README (``echop report --readm
 ``results.json`` (written by ``echop demo``)::
 
     {"dataset": {...}, "budget": {...},
-     "runs": {"SSR": {"metrics": <metrics.json of echop eval>, "train_seconds": s, "steps": n}, "EchoP": {...}},
+     "runs": {"SSR": {"metrics": <metrics.json of echop eval>, "train_seconds": s, "steps": n,
+                      "departures": <config.departures>}, "EchoP": {...}, "ego-status MLP": {...}},
      "curves": "curves.png", "figures": {"bev": [...], "cams": [...], "animation": "scene.gif" or null}}
 """
 
@@ -22,8 +23,10 @@ from .errors import EchopError
 from .labels import COMMANDS
 from .metrics import HORIZONS, markdown_table
 
-METHODS = ("SSR", "EchoP")  # the two trained models, in table order
+METHODS = ("SSR", "EchoP")  # the two trained camera models, in table order
+EGO = "ego-status MLP"  # trained beside them: what ego status alone reaches, no camera (the AD-MLP lesson)
 BASELINE = "constant velocity"  # scored by echop eval beside every model; taken from the EchoP run
+ROW_LABELS = {EGO: "ego-status MLP (no camera: ego status alone)"}
 README_BEGIN, README_END = "<!-- demo-results:begin -->", "<!-- demo-results:end -->"
 
 
@@ -35,9 +38,12 @@ def number(tree: dict, path: str, where: str) -> float:
     """``tree[a][b]...`` for ``path`` = ``"a.b..."``, required to be a finite number."""
     node = tree
     for key in path.split("."):
-        if not isinstance(node, dict) or key not in node:
+        if isinstance(node, dict) and key in node:
+            node = node[key]
+        elif isinstance(node, list) and key.isdigit() and int(key) < len(node):  # e.g. collisions.3s.0
+            node = node[int(key)]
+        else:
             raise ReportError(f"{where}: missing number {path!r}")
-        node = node[key]
     if isinstance(node, bool) or not isinstance(node, (int, float)) or not math.isfinite(node):
         raise ReportError(f"{where}: {path!r} is {node!r}, not a finite number")
     return float(node)
@@ -53,13 +59,55 @@ def require_open_loop(metrics: dict, where: str) -> dict:
 
 
 def _table_rows(results: dict) -> dict[str, dict]:
+    """Open-loop metrics by method: SSR, EchoP, the ego-status MLP, constant velocity."""
     runs = results.get("runs", {})
-    missing = [m for m in METHODS if m not in runs]
+    missing = [m for m in (*METHODS, EGO) if m not in runs]
     if missing:
         raise ReportError(f"results: no run for {', '.join(missing)}")
-    rows = {m: require_open_loop(runs[m].get("metrics", {}).get("model", {}), f"{m} metrics") for m in METHODS}
+    rows = {m: require_open_loop(runs[m].get("metrics", {}).get("model", {}), f"{m} metrics") for m in (*METHODS, EGO)}
     rows[BASELINE] = require_open_loop(runs["EchoP"]["metrics"].get("constant_velocity", {}), "constant-velocity metrics")
     return rows
+
+
+def _collisions(rows: dict[str, dict]) -> str:
+    """Each collision rate with its counts, so that 0.00 % is read against what was scored."""
+    lines = ["| method | UniAD: colliding / scored samples at 1 s, 2 s, 3 s | VAD: colliding / scored (sample, step) "
+             "pairs up to 3 s |", "|---|---|---|"]
+    for name, m in rows.items():
+        uni = ", ".join(f"{int(number(m, f'uniad.collisions.{h}.0', name))}/{int(number(m, f'uniad.collisions.{h}.1', name))}"
+                        for h in HORIZONS)
+        vad = f"{int(number(m, 'vad.collisions.3s.0', name))}/{int(number(m, 'vad.collisions.3s.1', name))}"
+        lines.append(f"| {ROW_LABELS.get(name, name)} | {uni} | {vad} |")
+    return "\n".join(lines)
+
+
+def _plans(results: dict) -> str:
+    """Whether each model's plan uses its input and follows the command (``plan`` of echop eval)."""
+    lines = ["| method | final-position spread (plan / GT) | mean final x, right-turn GT: plan (GT) | "
+             "mean final x, left-turn GT: plan (GT) |", "|---|---|---|---|"]
+    for name in (*METHODS, EGO):
+        where = f"{name} metrics"
+        cells = [f"{number(results, f'runs.{name}.metrics.plan.spread', where):.2f}"]
+        for c in ("right", "left"):
+            key = f"runs.{name}.metrics.plan.final_x.{c}"
+            n = int(number(results, f"{key}.samples", where))
+            cells.append("no samples" if n == 0 else
+                         f"{number(results, f'{key}.plan', where):+.2f} m ({number(results, f'{key}.gt', where):+.2f} m, {n} samples)")
+        lines.append(f"| {ROW_LABELS.get(name, name)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _departures(results: dict) -> str:
+    """The settings in which the trained camera models depart from the paper's, and why."""
+    seen = {}
+    for name in METHODS:
+        for d in results["runs"][name].get("departures", []):
+            seen.setdefault(d["key"], d)
+    if not seen:
+        return "Both camera models use the paper's settings throughout."
+    lines = ["| setting | demo | paper / SSR | why |", "|---|---|---|---|"]
+    lines += [f"| `{k}` | {d['value']} | {d['faithful']} | {d['why']} |" for k, d in seen.items()]
+    return "\n".join(lines)
 
 
 def _consistency(results: dict) -> str:
@@ -76,30 +124,40 @@ def _consistency(results: dict) -> str:
 def _reading(results: dict, rows: dict[str, dict]) -> str:
     """Sentences that follow from the numbers (computed here, never typed by hand)."""
     l2 = {m: r["uniad"]["L2"]["avg"] for m, r in rows.items()}
-    e, b = l2["EchoP"], l2["SSR"]
+    e, b, cv, ego = l2["EchoP"], l2["SSR"], l2[BASELINE], l2[EGO]
     cur = {m: number(results, f"runs.{m}.metrics.L_curbev", f"{m} metrics") for m in METHODS}
     out = [f"EchoP's average L2 (UniAD) is {e - b:+.2f} m ({100 * (e / b - 1):+.1f} %) against SSR's and its "
-           f"L_curbev {100 * (cur['EchoP'] / cur['SSR'] - 1):+.1f} %."]
-    if min(e, b) > l2[BASELINE]:
+           f"L_curbev {100 * (cur['EchoP'] / cur['SSR'] - 1):+.1f} %.",
+           f"Against constant velocity ({cv:.2f} m) SSR reaches {b / cv:.2f}x and EchoP {e / cv:.2f}x; against the "
+           f"ego-status MLP ({ego:.2f} m), {b / ego:.2f}x and {e / ego:.2f}x."]
+    if min(e, b) > cv:
         spread = max(number(results, f"runs.{m}.metrics.bev_spread", f"{m} metrics") for m in METHODS)
-        out.append(f"Neither trained model beats constant velocity ({l2[BASELINE]:.2f} m) with this budget.")
+        out.append(f"Neither camera model beats constant velocity with this budget.")
         if spread < 0.1:
-            out.append(f"Their BEVs barely vary between samples (spread at most {spread:.3f}), so the plans stay "
-                       "near a per-command mean. In short runs the world-model losses, whose target is the same "
-                       "encoder's BEV of the future frame, favour such a nearly constant BEV (the README's demo "
-                       "section measures it); longer training or pretrained image features are needed.")
+            out.append(f"Their BEVs barely vary between samples (spread at most {spread:.3f}): the world-model losses, "
+                       "whose target is the same encoder's BEV of the future frame, favour such a nearly constant BEV.")
     return " ".join(out)
 
 
+def _traffic(results: dict, rows: dict[str, dict]) -> str:
+    agents = number(results, "runs.EchoP.metrics.agents_per_keyframe", "EchoP metrics")
+    n = int(number(rows[BASELINE], "uniad.collisions.3s.1", BASELINE))
+    hits = [int(number(rows[BASELINE], f"uniad.collisions.{h}.0", BASELINE)) for h in HORIZONS]
+    return (f"The validation keyframes hold {agents:.2f} scored agents each on average (a box at the first future step, "
+            f"inside |x| < 15 m, |y| < 30 m, seen by the LiDAR). Constant velocity, which ignores the vehicles ahead, "
+            f"collides in {hits[0]}, {hits[1]} and {hits[2]} of {n} samples at 1, 2 and 3 s (UniAD protocol).")
+
+
 def _per_command(results: dict) -> str:
-    lines = ["| command | samples | " + " | ".join(f"{m} L2 avg (UniAD)" for m in METHODS) + " |", "|---|---|---|---|"]
+    names = (*METHODS, EGO)
+    lines = ["| command | samples | " + " | ".join(f"{m} L2 avg (UniAD)" for m in names) + " |", "|---|---|" + "---|" * len(names)]
     for c in COMMANDS:
         where = f"EchoP metrics, command {c}"
         n = int(number(results, f"runs.EchoP.metrics.per_command.{c}.num_samples", where))
         if n == 0:
-            lines.append(f"| {c} | 0 | – | – |")
+            lines.append(f"| {c} | 0 | " + " | ".join("–" for _ in names) + " |")
             continue
-        vals = [number(results, f"runs.{m}.metrics.per_command.{c}.uniad.L2.avg", f"{m} metrics, command {c}") for m in METHODS]
+        vals = [number(results, f"runs.{m}.metrics.per_command.{c}.uniad.L2.avg", f"{m} metrics, command {c}") for m in names]
         lines.append(f"| {c} | {n} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
     return "\n".join(lines)
 
@@ -113,7 +171,7 @@ def _file(out: Path, rel, what: str) -> str:
 def render(results: dict, out: Path) -> str:
     """The report's markdown; ``out`` is the folder the figure paths are relative to."""
     rows = _table_rows(results)
-    steps = {m: int(number(results, f"runs.{m}.steps", m)) for m in METHODS}
+    steps = {m: int(number(results, f"runs.{m}.steps", m)) for m in (*METHODS, EGO)}
     if len(set(steps.values())) > 1:
         raise ReportError(f"results: the models were trained for different numbers of steps ({steps}); "
                           f"the comparison needs the same budget")
@@ -124,11 +182,11 @@ def render(results: dict, out: Path) -> str:
         "",
         f"Synthetic nuScenes-format dataset `{d.get('dataroot', '?')}`: {int(number(d, 'scenes', 'dataset'))} scenes, "
         f"{int(number(d, 'train_samples', 'dataset'))} training and {int(number(d, 'val_samples', 'dataset'))} validation "
-        f"keyframes; commands {cmd}.",
+        f"keyframes; commands {cmd}; traffic density x{number(d, 'traffic', 'dataset'):g}.",
         f"Both models: preset `{b.get('preset', '?')}`, {int(number(b, 'epochs', 'budget'))} epoch(s) = "
         f"{int(number(b, 'steps', 'budget'))} steps of batch {int(number(b, 'batch_size', 'budget'))}, seed "
         f"{int(number(b, 'seed', 'budget'))}; training took "
-        + ", ".join(f"{number(results, f'runs.{m}.train_seconds', m):.0f} s ({m})" for m in METHODS)
+        + ", ".join(f"{number(results, f'runs.{m}.train_seconds', m):.0f} s ({m})" for m in (*METHODS, EGO))
         + ". EMA weights are evaluated.",
         "",
         "These are a small model trained for minutes on a small synthetic world: they show the system working end to "
@@ -139,9 +197,31 @@ def render(results: dict, out: Path) -> str:
         "L2 in metres, collision rate (CR) in %. UniAD protocol: the value at the 1/2/3 s step; VAD protocol: the mean "
         "over the steps up to that horizon (see docs/metrics.md).",
         "",
-        markdown_table(rows),
+        markdown_table({ROW_LABELS.get(k, k): v for k, v in rows.items()}),
         "",
         _reading(results, rows),
+        "",
+        "### Collisions, counted",
+        "",
+        _traffic(results, rows),
+        "",
+        _collisions(rows),
+        "",
+        "### Do the plans use the input and the command?",
+        "",
+        "The spread is the standard deviation of the planned 3 s position across validation samples over the GT's "
+        "(0: the same plan for every input). A plan that follows the command ends right (x > 0) for the samples "
+        "whose GT turns right and left (x < 0) for those that turn left.",
+        "",
+        _plans(results),
+        "",
+        "### Settings",
+        "",
+        "The camera models use the `tiny` preset, whose settings follow the paper except where a short CPU budget "
+        "needs otherwise (each is a config flag; the `paper` preset keeps the faithful value; see "
+        "docs/why_the_planner_did_not_learn.md):",
+        "",
+        _departures(results),
         "",
         "### By command",
         "",
@@ -186,7 +266,7 @@ def readme_block(results: dict) -> str:
              "|---|---|---|---|---|---|"]
     for name, m in rows.items():
         cur = (f"{number(results, f'runs.{name}.metrics.L_curbev', f'{name} metrics'):.4f}" if name in METHODS else "–")
-        lines.append(f"| {name} | {m['uniad']['L2']['avg']:.2f} | {m['uniad']['CR']['avg']:.2f} | "
+        lines.append(f"| {ROW_LABELS.get(name, name)} | {m['uniad']['L2']['avg']:.2f} | {m['uniad']['CR']['avg']:.2f} | "
                      f"{m['vad']['L2']['avg']:.2f} | {m['vad']['CR']['avg']:.2f} | {cur} |")
     b = results["budget"]
     lines += ["", f"*Written by `make demo` (preset `{b.get('preset')}`, {int(number(b, 'steps', 'budget'))} steps per "

@@ -14,7 +14,7 @@ from echop.demo import DemoConfig, demo
 def test_demo_runs_is_interrupted_and_continues(tmp_path, monkeypatch):
     cfg = DemoConfig(data=str(tmp_path / "data"), out=str(tmp_path / "runs"), scenes=5, synth_seed=1, keyframes=10,
                      image_size=(160, 90), epochs=1, save_every=5)
-    # 1. Ctrl-C during SSR's training, at step 7 (its last checkpoint is step 5).
+    # 1. Ctrl-C during the first model's training (the ego-status MLP), at step 7 (its last checkpoint is step 5).
     real_lr_factor = echop.train.lr_factor
 
     def interrupt_at_step_7(step, epoch, c):
@@ -26,7 +26,7 @@ def test_demo_runs_is_interrupted_and_continues(tmp_path, monkeypatch):
     logs = []
     with pytest.raises(KeyboardInterrupt):
         demo(cfg, log=logs.append)
-    assert (tmp_path / "runs/ssr/checkpoints/step_0000005.pt").is_file()
+    assert (tmp_path / "runs/ego_mlp/checkpoints/step_0000005.pt").is_file()
     monkeypatch.setattr(echop.train, "lr_factor", real_lr_factor)
 
     # 2. Ctrl-C just before EchoP's evaluation.
@@ -39,38 +39,43 @@ def test_demo_runs_is_interrupted_and_continues(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         demo(cfg, log=interrupt_before_echop_eval)
     assert any("[data] reusing" in m for m in logs)
-    assert any("[train] SSR: resuming from" in m and "(step 5)" in m for m in logs)
+    assert any("[train] ego-status MLP: resuming from" in m and "(step 5)" in m for m in logs)
 
     # 3. The last run reuses all of it and writes the report.
     logs = []
     report = demo(cfg, log=logs.append)
-    for stage in ("[data] reusing", "[train] SSR: finished", "[eval] SSR: reusing", "[train] EchoP: finished"):
+    for stage in ("[data] reusing", "[train] ego-status MLP: finished", "[eval] ego-status MLP: reusing",
+                  "[train] SSR: finished", "[eval] SSR: reusing", "[train] EchoP: finished"):
         assert any(m.startswith(stage) for m in logs), (stage, logs)
     assert any(m.startswith("[eval] EchoP: ") and "reusing" not in m for m in logs)
     text = report.read_text()
     results = json.loads((report.parent / "results.json").read_text())
-    assert results["runs"]["SSR"]["steps"] == results["runs"]["EchoP"]["steps"] == results["budget"]["steps"] > 7
+    steps = {name: run["steps"] for name, run in results["runs"].items()}
+    assert set(steps) == {"ego-status MLP", "SSR", "EchoP"} and set(steps.values()) == {results["budget"]["steps"]}
+    assert results["budget"]["steps"] > 7
     assert "| EchoP | UniAD (at step) |" in text and "| SSR | VAD (average) |" in text and "nan" not in text.lower()
+    assert "| ego-status MLP (no camera: ego status alone) | UniAD (at step) |" in text
+    assert "| `model.world_model_grad` | 0.0 | 1.0 |" in text  # the tiny preset's departures, with reasons
     assert "L_curbev" in text and (report.parent / results["curves"]).stat().st_size > 1000
     for f in results["figures"]["bev"] + results["figures"]["cams"] + [results["figures"]["animation"]]:
         assert (report.parent / f).stat().st_size > 1000, f
 
 
 def test_runs_from_another_dataset_or_seed_are_not_continued(tmp_path):
-    from echop.demo import drop_stale_runs
+    from echop.stages import drop_stale_runs
 
     for run in ("ssr", "echop"):
         (tmp_path / run / "checkpoints").mkdir(parents=True)
     logs = []
-    drop_stale_runs(tmp_path, {"tables_digest": "a", "seed": 0}, logs.append)
-    drop_stale_runs(tmp_path, {"tables_digest": "a", "seed": 0}, logs.append)
+    drop_stale_runs(tmp_path, ["ssr", "echop"], {"tables_digest": "a", "seed": 0}, logs.append)
+    drop_stale_runs(tmp_path, ["ssr", "echop"], {"tables_digest": "a", "seed": 0}, logs.append)
     assert (tmp_path / "ssr").is_dir() and (tmp_path / "echop").is_dir() and not logs
-    drop_stale_runs(tmp_path, {"tables_digest": "b", "seed": 0}, logs.append)
+    drop_stale_runs(tmp_path, ["ssr", "echop"], {"tables_digest": "b", "seed": 0}, logs.append)
     assert not (tmp_path / "ssr").exists() and not (tmp_path / "echop").exists() and "afresh" in logs[0]
 
 
 def test_cut_short_json_is_treated_as_missing(tmp_path):
-    from echop.demo import read_json, write_json
+    from echop.stages import read_json, write_json
 
     write_json(tmp_path / "m.json", {"checkpoint": "a"})
     assert read_json(tmp_path / "m.json") == {"checkpoint": "a"}

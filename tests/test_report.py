@@ -22,7 +22,13 @@ def _metrics(l2_scale: float, curbev: float) -> dict:
     cmds = np.array([0, 1, 2, 2])
     return {"model": aggregate(l2, col, valid), "constant_velocity": aggregate(2 * l2, col, valid),
             "per_command": {c: aggregate(l2, col, valid & (cmds == k)) for k, c in enumerate(COMMANDS)},
-            "L_curbev": curbev, "bev_spread": 0.5, "num_infos": 4}
+            "L_curbev": curbev, "bev_spread": 0.5, "num_infos": 4, "agents_per_keyframe": 3.25,
+            "plan": {"spread": 0.8, "spread_forward": 0.7,
+                     "final_x": {"right": {"samples": 1, "plan": 4.5, "gt": 5.0}, "left": {"samples": 1, "plan": -3.0, "gt": -5.5},
+                                 "straight": {"samples": 2, "plan": 0.1, "gt": 0.0}}}}
+
+
+DEPARTURES = [{"key": "model.traj_norm", "value": True, "faithful": False, "why": "modes start at the mean"}]
 
 
 @pytest.fixture()
@@ -31,10 +37,11 @@ def results(tmp_path):
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / name).write_bytes(b"png")
     return {"dataset": {"dataroot": "data/demo", "scenes": 2, "train_samples": 30, "val_samples": 10,
-                        "commands": {"right": 0.25, "left": 0.25, "straight": 0.5}},
+                        "commands": {"right": 0.25, "left": 0.25, "straight": 0.5}, "traffic": 2.5},
             "budget": {"preset": "tiny", "epochs": 1, "steps": 30, "batch_size": 1, "seed": 0},
-            "runs": {"SSR": {"metrics": _metrics(0.2, 0.08), "train_seconds": 10.0, "steps": 30},
-                     "EchoP": {"metrics": _metrics(0.1, 0.06), "train_seconds": 11.0, "steps": 30}},
+            "runs": {"SSR": {"metrics": _metrics(0.2, 0.08), "train_seconds": 10.0, "steps": 30, "departures": DEPARTURES},
+                     "EchoP": {"metrics": _metrics(0.1, 0.06), "train_seconds": 11.0, "steps": 30, "departures": DEPARTURES},
+                     "ego-status MLP": {"metrics": _metrics(0.05, None), "train_seconds": 1.0, "steps": 30, "departures": []}},
             "curves": "curves.png",
             "figures": {"bev": ["figures/bev_00001.png"], "cams": ["figures/cams_00001.png"], "animation": None}}
 
@@ -50,6 +57,15 @@ def test_report_holds_the_numbers(results, tmp_path):
     assert "| EchoP | 0.0600 | -25.0 % | 0.500 |" in text  # L_curbev relative to SSR's 0.08
     assert "![training curves](curves.png)" in text and "nan" not in text.lower()
     assert (tmp_path / "results.json").is_file()
+    # The ego-status MLP (L2 0.05 per step): labelled as what ego status alone reaches.
+    assert "| ego-status MLP (no camera: ego status alone) | UniAD (at step) | 0.10 | 0.20 | 0.30 | 0.20 |" in text
+    # Counts: 1 of 4 samples collides at step 4 (2.0 s): UniAD 0/4, 1/4, 0/4; VAD 1 of 24 (sample, step) pairs.
+    assert "| EchoP | 0/4, 1/4, 0/4 | 1/24 |" in text and "| constant velocity | 0/4, 1/4, 0/4 | 1/24 |" in text
+    assert "3.25 scored agents" in text and "collides in 0, 1 and 0 of 4 samples" in text
+    assert "| SSR | 0.80 | +4.50 m (+5.00 m, 1 samples) | -3.00 m (-5.50 m, 1 samples) |" in text
+    assert "| `model.traj_norm` | True | False | modes start at the mean |" in text
+    # EchoP 0.40 m against constant velocity 0.80 m (0.50x) and the ego-status MLP 0.20 m (2.00x).
+    assert "SSR reaches 1.00x and EchoP 0.50x; against the ego-status MLP (0.20 m), 4.00x and 2.00x." in text
 
 
 @pytest.mark.parametrize("path, named", [
@@ -59,6 +75,9 @@ def test_report_holds_the_numbers(results, tmp_path):
     ("runs.EchoP.metrics.constant_velocity.uniad.CR.avg", "constant-velocity metrics: .*'uniad.CR.avg'"),
     ("runs.SSR.metrics.per_command.left.uniad.L2.avg", "SSR metrics, command left: .*L2.avg"),
     ("runs.SSR.train_seconds", "'runs.SSR.train_seconds'"),
+    ("runs.EchoP.metrics.plan.spread", "EchoP metrics: .*'runs.EchoP.metrics.plan.spread'"),
+    ("runs.ego-status MLP.metrics.model.uniad.L2.avg", "ego-status MLP metrics: .*'uniad.L2.avg'"),
+    ("runs.EchoP.metrics.agents_per_keyframe", "EchoP metrics: .*'runs.EchoP.metrics.agents_per_keyframe'"),
     ("budget.steps", "budget: .*'steps'"),
     ("dataset.commands.left", "dataset: .*'commands.left'")])
 @pytest.mark.parametrize("how", ["delete", "none", "nan"])
@@ -82,6 +101,10 @@ def test_missing_run_or_figure_is_an_error(results, tmp_path):
     del no_ssr["runs"]["SSR"]
     with pytest.raises(ReportError, match="no run for SSR"):
         render(no_ssr, tmp_path)
+    no_ego = copy.deepcopy(results)
+    del no_ego["runs"]["ego-status MLP"]
+    with pytest.raises(ReportError, match="no run for ego-status MLP"):
+        render(no_ego, tmp_path)
     uneven = copy.deepcopy(results)
     uneven["runs"]["SSR"]["steps"] = 29
     with pytest.raises(ReportError, match="different numbers of steps"):
