@@ -241,7 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=d.out)
     p.add_argument("--scenes", type=int, default=d.scenes)
     p.add_argument("--synth-seed", type=int, default=d.synth_seed)
-    p.add_argument("--epochs", type=int, default=d.epochs, help="training epochs of each model (3: about 5 min per camera model)")
+    p.add_argument("--epochs", type=int, default=d.epochs, help="training epochs of each model (2: about 5 min per camera model)")
     p.add_argument("--traffic", type=float, default=d.traffic, help="traffic density multiplier of the dataset")
     p.add_argument("--seed", type=int, default=d.seed, help="training seed, the same for every model")
     p.set_defaults(func=_demo)

@@ -42,12 +42,14 @@ def run_folder(name: str) -> str:
 class DemoConfig:
     data: str = "data/demo"
     out: str = "runs/demo"
-    scenes: int = 10  # 8 train + 2 val scenes of 20 s
-    synth_seed: int = 9  # val: an intersection and an on-ramp merge
+    scenes: int = 15  # 12 train + 3 val scenes of 20 s
+    # Chosen from the scenes' routes alone, before any training: its val scenes turn right (intersection)
+    # and left (roundabout) and hold a highway, so that command following and collisions can be measured.
+    synth_seed: int = 2
     keyframes: int = 40
     image_size: tuple[int, int] = (640, 360)
-    traffic: float = 2.5  # denser than the default mix: about 4 scored agents per val keyframe instead of 0.6
-    epochs: int = 3
+    traffic: float = 2.5  # denser than the default mix: 4.3 scored agents per val keyframe instead of 0.6
+    epochs: int = 2  # 960 steps of batch 1
     seed: int = 0
     save_every: int = 50
 
