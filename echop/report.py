@@ -183,7 +183,7 @@ def render(results: dict, out: Path) -> str:
         f"Synthetic nuScenes-format dataset `{d.get('dataroot', '?')}`: {int(number(d, 'scenes', 'dataset'))} scenes, "
         f"{int(number(d, 'train_samples', 'dataset'))} training and {int(number(d, 'val_samples', 'dataset'))} validation "
         f"keyframes; commands {cmd}; traffic density x{number(d, 'traffic', 'dataset'):g}.",
-        f"Both models: preset `{b.get('preset', '?')}`, {int(number(b, 'epochs', 'budget'))} epoch(s) = "
+        f"All three models: preset `{b.get('preset', '?')}`, {int(number(b, 'epochs', 'budget'))} epoch(s) = "
         f"{int(number(b, 'steps', 'budget'))} steps of batch {int(number(b, 'batch_size', 'budget'))}, seed "
         f"{int(number(b, 'seed', 'budget'))}; training took "
         + ", ".join(f"{number(results, f'runs.{m}.train_seconds', m):.0f} s ({m})" for m in (*METHODS, EGO))
@@ -262,11 +262,12 @@ def render(results: dict, out: Path) -> str:
 def readme_block(results: dict) -> str:
     """The compact results table for the README (between the ``demo-results`` markers)."""
     rows = _table_rows(results)
-    lines = ["| method | L2 avg UniAD (m) | CR avg UniAD (%) | L2 avg VAD (m) | CR avg VAD (%) | L_curbev |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| method | L2 avg UniAD (m) | CR avg UniAD (%) | collisions at 3 s (UniAD) | L2 avg VAD (m) | CR avg VAD (%) "
+             "| L_curbev |", "|---|---|---|---|---|---|---|"]
     for name, m in rows.items():
         cur = (f"{number(results, f'runs.{name}.metrics.L_curbev', f'{name} metrics'):.4f}" if name in METHODS else "–")
-        lines.append(f"| {ROW_LABELS.get(name, name)} | {m['uniad']['L2']['avg']:.2f} | {m['uniad']['CR']['avg']:.2f} | "
+        hits = f"{int(number(m, 'uniad.collisions.3s.0', name))}/{int(number(m, 'uniad.collisions.3s.1', name))}"
+        lines.append(f"| {ROW_LABELS.get(name, name)} | {m['uniad']['L2']['avg']:.2f} | {m['uniad']['CR']['avg']:.2f} | {hits} | "
                      f"{m['vad']['L2']['avg']:.2f} | {m['vad']['CR']['avg']:.2f} | {cur} |")
     b = results["budget"]
     lines += ["", f"*Written by `make demo` (preset `{b.get('preset')}`, {int(number(b, 'steps', 'budget'))} steps per "

@@ -32,8 +32,8 @@ METRICS = (("L2 avg UniAD (m)", "model.uniad.L2.avg", "{:.3f}"), ("L2 avg VAD (m
 class StudyConfig:
     data: str = "data/study"
     out: str = "runs/study"
-    scenes: int = 20  # 16 train + 4 val scenes of 20 s: twice the demo's
-    synth_seed: int = 2
+    scenes: int = 30  # 24 train + 6 val scenes of 20 s: twice the demo's
+    synth_seed: int = 7  # not chosen for anything (the demo's is 2)
     traffic: float = 2.5
     keyframes: int = 40
     image_size: tuple[int, int] = (640, 360)

@@ -127,7 +127,7 @@ def test_readme_block_is_replaced_between_the_markers(results, tmp_path):
     update_readme(readme, results)
     text = readme.read_text()
     assert "old table" not in text and text.startswith("intro\n") and text.endswith("outro\n")
-    assert "| EchoP | 0.40 | 8.33 | 0.25 | 3.47 | 0.0600 |" in text
+    assert "| EchoP | 0.40 | 8.33 | 0/4 | 0.25 | 3.47 | 0.0600 |" in text
     readme.write_text("no markers\n")
     with pytest.raises(ReportError, match="markers"):
         update_readme(readme, results)
