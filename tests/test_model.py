@@ -197,3 +197,18 @@ def test_training_statistics_normalise_can_bus_and_trajectories(infos):
     with torch.no_grad():
         torch.testing.assert_close(model.encoder.can_bus_embedding(x),
                                    model.encoder.can_bus_mlp((x - model.encoder.can_bus_mean) / model.encoder.can_bus_std))
+
+
+def test_tsa_heads_sample_their_own_directions_in_both_queue_frames():
+    """BEVFormer's TSA initialisation: head m of either queue frame samples along angle 2*pi*m/M (the bias is
+    laid out [heads, queue, points]; reading it queue-major would give pairs of heads the same direction)."""
+    from echop.model.bev_encoder import TemporalSelfAttention
+
+    heads, points = 4, 2
+    tsa = TemporalSelfAttention(dim=16, heads=heads, points=points, dropout=0.0)
+    off, w = tsa.sampling(torch.randn(1, 5, 32))  # [1, 5, 2, M, 1, P, 2]
+    expected = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])  # angle m * 90 deg, max-normalised
+    for frame in range(2):
+        for p in range(points):
+            torch.testing.assert_close(off[0, 0, frame, :, 0, p], expected * (p + 1), atol=1e-6, rtol=0)
+    torch.testing.assert_close(w.sum(-1), torch.ones(1, 5, 2, heads, 1))

@@ -52,6 +52,16 @@ class TemporalSelfAttention(DeformableProjections):
         super().__init__(2 * dim, dim, heads, 2, points, dropout)  # offsets per queue frame(2) x heads x points
         self.shift_both = shift_both
 
+    def sampling(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """q: [B, HW, 2C] -> offsets [B, HW, 2, M, 1, P, 2] (in cells) and weights [B, HW, 2, M, 1, P], queue
+        frame first. The linear layers hold BEVFormer's layout [heads, queue, points], the one _init_offsets
+        writes, so that at initialisation every head looks its own way in both frames."""
+        B, HW, _ = q.shape
+        M, P = self.heads, self.points
+        off = self.offsets(q).view(B, HW, M, 2, 1, P, 2).transpose(2, 3)
+        w = self.weights(q).view(B, HW, M, 2, 1, P).softmax(-1).transpose(2, 3)
+        return off, w
+
     def forward(self, query: torch.Tensor, pos: torch.Tensor, prev_bev: torch.Tensor | None, ref: torch.Tensor,
                 shift: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
         """query, pos, prev_bev: [B, HW, C]; ref: [HW, 2] cell centres in [0, 1]; shift: [B, 2] (x, y) of
@@ -59,9 +69,8 @@ class TemporalSelfAttention(DeformableProjections):
         B, HW, C = query.shape
         prev = query if prev_bev is None else prev_bev
         q = torch.cat([prev, query + pos], -1)  # [B, HW, 2C]
-        M, P = self.heads, self.points
-        off = self.offsets(q).view(B, HW, 2, M, 1, P, 2)
-        w = self.weights(q).view(B, HW, 2, M, 1, P).softmax(-1)
+        M = self.heads
+        off, w = self.sampling(q)
         value = self.value_proj(torch.stack([prev, query], 1).flatten(0, 1)).view(2 * B, HW, M, C // M)
         H, W = shape
         if self.shift_both:  # BEVFormer/SSR as released: both halves, even without a previous BEV (spec 12)
