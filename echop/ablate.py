@@ -23,6 +23,7 @@ ABLATIONS: dict[str, list[str]] = {
     "EchoP, traj_norm=false": ["model.traj_norm=false"],
     "EchoP, can_bus_norm=false": ["model.can_bus_norm=false"],
     "EchoP, world_model_grad=1": ["model.world_model_grad=1.0"],
+    "EchoP, wrap_yaw_delta=false": ["data.wrap_yaw_delta=false"],
     "EchoP, the paper's settings": ["model.traj_norm=false", "model.can_bus_norm=false", "model.world_model_grad=1.0",
                                     "data.wrap_yaw_delta=false"],
 }

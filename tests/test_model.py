@@ -212,3 +212,27 @@ def test_tsa_heads_sample_their_own_directions_in_both_queue_frames():
         for p in range(points):
             torch.testing.assert_close(off[0, 0, frame, :, 0, p], expected * (p + 1), atol=1e-6, rtol=0)
     torch.testing.assert_close(w.sum(-1), torch.ones(1, 5, 2, heads, 1))
+
+
+def test_tsa_value_is_the_layer0_query_when_a_previous_bev_exists():
+    """BEVFormer stacks [prev BEV, layer-0 query] once as every layer's TSA value; without a previous BEV
+    each layer's value is its own input (spec architecture.md 4.2)."""
+    from echop.model.bev_encoder import BEVEncoder
+    from echop.model.echop import PC_RANGE
+
+    torch.manual_seed(0)
+    enc = BEVEncoder(dim=16, bev_h=4, bev_w=4, pc_range=PC_RANGE, layers=2, heads=2, ffn=32, tsa_points=2, sca_points=4,
+                     num_z=2, num_cams=2, dropout=0.0).eval()
+    seen = {}
+    enc.layers[1].tsa.value_proj.register_forward_hook(lambda m, i, o: seen.__setitem__("value", i[0]))
+    enc.layers[1].register_forward_pre_hook(lambda m, a: seen.__setitem__("input", a[0]))
+    feats, l2i, can = torch.randn(1, 2, 16, 3, 5), torch.eye(4).expand(1, 2, 4, 4), torch.randn(1, 18)
+    first = enc.bev_embedding[None] + enc.can_bus_embedding(can)[:, None]  # [1, HW, C]
+    with torch.no_grad():
+        prev = torch.randn(1, 16, 16)
+        enc(feats, l2i, can, (96, 160), prev_bev=prev)
+        torch.testing.assert_close(seen["value"][0], prev[0])
+        torch.testing.assert_close(seen["value"][1], first[0])
+        enc(feats, l2i, can, (96, 160))
+        torch.testing.assert_close(seen["value"][1], seen["input"][0])
+        assert not torch.allclose(seen["value"][1], first[0])

@@ -63,15 +63,19 @@ class TemporalSelfAttention(DeformableProjections):
         return off, w
 
     def forward(self, query: torch.Tensor, pos: torch.Tensor, prev_bev: torch.Tensor | None, ref: torch.Tensor,
-                shift: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
+                shift: torch.Tensor, shape: tuple[int, int], first_query: torch.Tensor) -> torch.Tensor:
         """query, pos, prev_bev: [B, HW, C]; ref: [HW, 2] cell centres in [0, 1]; shift: [B, 2] (x, y) of
-        the previous BEV's reference points due to ego motion. Returns [B, HW, C]."""
+        the previous BEV's reference points due to ego motion; first_query [B, HW, C]: the encoder's layer-0
+        query. Returns [B, HW, C].
+
+        Value (BEVFormer as released, spec 4.2): [prev BEV, layer-0 query] when a previous BEV exists (the
+        encoder stacks them once for all layers), else [query, query] of the current layer."""
         B, HW, C = query.shape
-        prev = query if prev_bev is None else prev_bev
+        prev, current = (query, query) if prev_bev is None else (prev_bev, first_query)
         q = torch.cat([prev, query + pos], -1)  # [B, HW, 2C]
         M = self.heads
         off, w = self.sampling(q)
-        value = self.value_proj(torch.stack([prev, query], 1).flatten(0, 1)).view(2 * B, HW, M, C // M)
+        value = self.value_proj(torch.stack([prev, current], 1).flatten(0, 1)).view(2 * B, HW, M, C // M)
         H, W = shape
         if self.shift_both:  # BEVFormer/SSR as released: both halves, even without a previous BEV (spec 12)
             refs = (ref + shift[:, None])[:, None].expand(B, 2, HW, 2)
@@ -128,8 +132,8 @@ class EncoderLayer(nn.Module):
         self.ffn = nn.Sequential(nn.Linear(dim, ffn), nn.ReLU(), nn.Dropout(dropout), nn.Linear(ffn, dim), nn.Dropout(dropout))
         self.norms = nn.ModuleList(nn.LayerNorm(dim) for _ in range(3))
 
-    def forward(self, query, pos, prev_bev, ref_2d, shift, shape, feats, ref_cam, visible):
-        query = self.norms[0](self.tsa(query, pos, prev_bev, ref_2d, shift, shape))
+    def forward(self, query, pos, prev_bev, ref_2d, shift, shape, feats, ref_cam, visible, first_query):
+        query = self.norms[0](self.tsa(query, pos, prev_bev, ref_2d, shift, shape, first_query))
         query = self.norms[1](self.sca(query, feats, ref_cam, visible))
         return self.norms[2](query + self.ffn(query))
 
@@ -202,8 +206,10 @@ class BEVEncoder(nn.Module):
         pos = self.positional()[None].expand(B, -1, -1)
         ref_cam, visible = self.pillars_in_cameras(lidar2img, image_hw)
         shift = self.ego_shift(can_bus)
+        first_query = query  # [B, HW, C]: TSA's "current" value at every layer when a previous BEV exists
         for layer in self.layers:
-            query = layer(query, pos, prev_bev, self.ref_2d, shift, (self.bev_h, self.bev_w), feats, ref_cam, visible)
+            query = layer(query, pos, prev_bev, self.ref_2d, shift, (self.bev_h, self.bev_w), feats, ref_cam, visible,
+                          first_query)
         return query
 
     def ego_shift(self, can_bus: torch.Tensor) -> torch.Tensor:
