@@ -236,3 +236,41 @@ def test_can_bus_yaw_delta_across_heading_zero():
     assert released[1, 17] == pytest.approx(-358.0) and wrapped[1, 17] == pytest.approx(2.0)  # BEVFormer's jump / the turn
     assert released[0, 17] == wrapped[0, 17] == 0.0 and released[1, 0] == pytest.approx(4.0)  # first frame: no motion
     assert np.allclose(np.delete(released, 17, axis=1), np.delete(wrapped, 17, axis=1))  # nothing else changes
+
+
+class _RunsACommand:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):  # what a crafted pickle does: call a function while loading
+        return (shutil.copyfile, (__file__, self.marker))
+
+
+def test_an_info_file_that_would_run_code_is_refused_and_nothing_runs(infos, tmp_path):
+    _, _, paths = infos
+    marker = tmp_path / "it_ran"
+    data = pickle.loads(paths["train"].read_bytes())
+    for where in ("metadata", "info"):
+        evil = tmp_path / f"evil_{where}.pkl"
+        crafted = {**data, "metadata": {**data["metadata"], "x": _RunsACommand(marker)}} if where == "metadata" else \
+            {**data, "infos": [{**data["infos"][0], "cams": _RunsACommand(marker)}, *data["infos"][1:]]}
+        evil.write_bytes(pickle.dumps(crafted))
+        with pytest.raises(InfoError, match=r"refers to shutil\.copyfile.*nothing in it ran"):
+            load_infos(evil)
+        assert not marker.exists()
+
+
+def test_an_info_file_in_vads_layout_loads(infos, tmp_path):
+    """VAD's converter writes {'infos': [...], 'metadata': {'version': ...}} with numpy arrays and scalars;
+    pickle protocol 2 (and bytes through _codecs) as well as the newest protocol must load."""
+    _, _, paths = infos
+    ours = pickle.loads(paths["train"].read_bytes())["infos"]
+    vad = [{**info, "timestamp": np.int64(info["timestamp"]), "fut_valid_flag": np.bool_(info["fut_valid_flag"]),
+            "gt_names": np.array(["car", "pedestrian"]), "lidar_path": b"samples/LIDAR_TOP/x.pcd.bin"} for info in ours]
+    for protocol in (2, pickle.HIGHEST_PROTOCOL):
+        path = tmp_path / f"vad_nuscenes_infos_temporal_train_p{protocol}.pkl"
+        path.write_bytes(pickle.dumps({"infos": vad, "metadata": {"version": "v1.0-trainval"}}, protocol=protocol))
+        loaded, meta = load_infos(path)
+        assert meta == {"version": "v1.0-trainval"} and len(loaded) == len(ours)
+        np.testing.assert_array_equal(loaded[3]["gt_ego_fut_trajs"], ours[3]["gt_ego_fut_trajs"])
+        assert loaded[3]["timestamp"] == ours[3]["timestamp"] and list(loaded[0]["gt_names"]) == ["car", "pedestrian"]

@@ -398,14 +398,44 @@ def save_infos(path: Path, infos: list[dict], meta: dict) -> None:
     os.replace(tmp, path)
 
 
+# The only globals an info pickle may name (echop's and VAD's hold numpy arrays, numpy scalars and builtin
+# containers; protocol 2 adds _codecs.encode for bytes). Anything else would be code run by pickle.
+SAFE_GLOBALS = {(m, n) for m in ("numpy.core.multiarray", "numpy._core.multiarray") for n in ("_reconstruct", "scalar")} | {
+    (m, "_frombuffer") for m in ("numpy.core.numeric", "numpy._core.numeric")} | {
+    ("numpy", "ndarray"), ("numpy", "dtype"), ("_codecs", "encode"), ("collections", "OrderedDict")}
+
+
+class UnsafePickle(pickle.UnpicklingError):
+    pass
+
+
+class _InfoUnpickler(pickle.Unpickler):
+    """Unpickles data only: numpy arrays, dtypes and scalars and builtin containers (``SAFE_GLOBALS``)."""
+
+    def find_class(self, module: str, name: str):
+        if (module, name) not in SAFE_GLOBALS:
+            raise UnsafePickle(f"{module}.{name}")
+        return super().find_class(module, name)
+
+
+def read_pickle(path: Path):
+    """``pickle.load`` restricted to ``SAFE_GLOBALS``: a crafted file raises ``UnsafePickle``, nothing runs."""
+    with open(path, "rb") as f:
+        return _InfoUnpickler(f).load()
+
+
 def load_infos(path: str | Path, dataroot: str | None = None) -> tuple[list[dict], dict]:
-    """Load an info pickle written by ``echop prepare`` or by VAD's converter, refusing stale or foreign ones."""
+    """Load an info pickle written by ``echop prepare`` or by VAD's converter, refusing stale or foreign ones.
+    The file is untrusted: it is read by ``read_pickle``, which builds nothing but data."""
     path = Path(path)
     if not path.is_file():
         raise InfoError(f"info file {path} does not exist; build it with `echop prepare`")
     try:
-        with open(path, "rb") as f:
-            data = pickle.load(f)
+        data = read_pickle(path)
+    except UnsafePickle as e:
+        raise InfoError(f"info file {path} refers to {e}, which an info file never holds (only numpy arrays and "
+                        f"builtin containers): it was not loaded and nothing in it ran. Rebuild it with `echop prepare`, "
+                        f"or use a file from a source you trust") from None
     except Exception as e:
         raise InfoError(f"info file {path} is corrupt ({type(e).__name__}: {e}); rebuild it with `echop prepare`") from None
     if not isinstance(data, dict) or not isinstance(data.get("infos"), list) or not isinstance(data.get("metadata"), dict):
