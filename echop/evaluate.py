@@ -23,7 +23,7 @@ from .data.infos import NAME_MAPPING, PC_RANGE, load_infos
 from .labels import COMMANDS
 from .metrics import aggregate, markdown_table, per_step
 from .model.echop import EchoP
-from .train import load_model
+from .checkpoint import load_model
 
 
 def agent_futures(info: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

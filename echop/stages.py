@@ -104,7 +104,8 @@ def drop_stale_runs(out: Path, runs: list[str], made_from: dict, log=print) -> N
 
 def ensure_trained(name: str, tcfg, log=print) -> dict:
     """Train (or resume, or reuse) one run: its final checkpoint, steps and training seconds (summed over resumes)."""
-    from .train import load_checkpoint, train
+    from .checkpoint import load_checkpoint
+    from .train import train
 
     run = Path(tcfg.run_dir)
     ckpts = sorted((run / "checkpoints").glob("step_*.pt"))

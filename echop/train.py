@@ -22,16 +22,12 @@ from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler, Sampler
 
 from . import __version__
+from .checkpoint import CheckpointError, build_model, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from .config import TrainConfig, from_dict
-from .errors import EchopError, InputError
+from .errors import EchopError
 from .data.dataset import PlanningDataset, SkippedSamples, collate, subset_indices
 from .data.infos import load_infos
 from .model.echop import EchoP
-from .model.ego_mlp import EgoStatusMLP
-
-
-class CheckpointError(EchopError, RuntimeError):
-    """A truncated, corrupt or mismatched checkpoint; the message names the file."""
 
 
 class NonFiniteLoss(EchopError, RuntimeError):
@@ -61,55 +57,6 @@ class SkipFirst(Sampler):
 
     def __len__(self) -> int:
         return max(0, len(self.sampler) - self.skip)
-
-
-def save_checkpoint(path: Path, state: dict) -> None:
-    """Atomic: write a temp file in the same folder, then rename over the target."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path: str | Path) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint {path} does not exist")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:
-        raise CheckpointError(f"checkpoint {path} is truncated or corrupt ({type(e).__name__}: {e}); "
-                              f"resume from an earlier one in the same folder") from None
-    if not isinstance(state, dict) or "model" not in state or "config" not in state:
-        raise CheckpointError(f"{path} is not an echop checkpoint (no 'model'/'config' entries)")
-    return state
-
-
-def _rng_state() -> dict:
-    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
-            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
-
-
-def _set_rng_state(s: dict) -> None:
-    random.setstate(s["python"]), np.random.set_state(s["numpy"]), torch.set_rng_state(s["torch"])
-    if s["cuda"]:
-        torch.cuda.set_rng_state_all(s["cuda"])
-
-
-def build_model(cfg: TrainConfig) -> nn.Module:
-    if cfg.planner == "echop":
-        return EchoP(cfg.model)
-    if cfg.planner == "ego_mlp":
-        return EgoStatusMLP()
-    raise InputError(f"planner must be 'echop' or 'ego_mlp', got {cfg.planner!r}")
-
-
-def load_model(checkpoint: str | Path, weights: str = "ema") -> tuple[nn.Module, TrainConfig]:
-    """A checkpoint's model in eval mode with its EMA (``"ema"``) or raw (``"raw"``) weights, and its config."""
-    state = load_checkpoint(checkpoint)
-    cfg = from_dict(state["config"])
-    model = build_model(cfg)
-    model.load_state_dict(state["ema" if weights == "ema" else "model"])
-    return model.eval(), cfg
 
 
 def set_training_stats(model: EchoP, dataset: PlanningDataset) -> None:
@@ -176,7 +123,7 @@ def train(cfg: TrainConfig, resume: str | None = None, log=print) -> dict:
         model.load_state_dict(state["model"]), ema.load_state_dict(state["ema"]), opt.load_state_dict(state["optimizer"])
         scaler.load_state_dict(state["scaler"])
         step, epoch, in_epoch, best = state["step"], state["epoch"], state["step_in_epoch"], state["best"]
-        _set_rng_state(state["rng"])
+        set_rng_state(state["rng"])
     net = nn.parallel.DistributedDataParallel(model, find_unused_parameters=True) if world > 1 else model
     run = Path(cfg.run_dir)
     ckpt_dir = run / "checkpoints"
@@ -192,7 +139,7 @@ def train(cfg: TrainConfig, resume: str | None = None, log=print) -> dict:
     def checkpoint(name: str) -> Path:
         path = ckpt_dir / name
         save_checkpoint(path, {"model": model.state_dict(), "ema": ema.state_dict(), "optimizer": opt.state_dict(),
-                               "scaler": scaler.state_dict(), "rng": _rng_state(), "step": step, "epoch": epoch,
+                               "scaler": scaler.state_dict(), "rng": rng_state(), "step": step, "epoch": epoch,
                                "step_in_epoch": in_epoch, "best": best, "config": asdict(cfg), "code_version": __version__})
         if name.startswith("step_"):
             for old in sorted(ckpt_dir.glob("step_*.pt"))[: -cfg.keep_last]:

@@ -124,7 +124,7 @@ class Planners:
 
     def __init__(self, checkpoints: list[str], infos: list[dict]):
         from .data.dataset import PlanningDataset
-        from .train import load_model
+        from .checkpoint import load_model
 
         self.models = []
         for ckpt in checkpoints:

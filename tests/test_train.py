@@ -13,7 +13,8 @@ import torch
 
 from echop import cli
 from echop.config import load
-from echop.train import CheckpointError, NonFiniteLoss, load_checkpoint, lr_factor, train
+from echop.checkpoint import CheckpointError, load_checkpoint
+from echop.train import NonFiniteLoss, lr_factor, train
 
 
 def _cfg(infos, run_dir, *extra):
@@ -107,6 +108,48 @@ def test_eval_writes_predictions_metrics_and_consistency(train_infos, infos, tmp
     # The constant-velocity baseline is exact on a straight constant-speed future, so it must beat a
     # barely trained model on L2.
     assert m["constant_velocity"]["vad"]["L2"]["avg"] < m["model"]["vad"]["L2"]["avg"]
+    # Released weights (.safetensors, no pickle) plan exactly as the checkpoint's EMA weights.
+    weights = tmp_path / "w" / "echop.safetensors"
+    assert cli.main(["export-weights", "--checkpoint", run["last_checkpoint"], "--out", str(weights)]) == 0
+    assert cli.main(["eval", "--checkpoint", str(weights), "--infos", val, "--out", str(tmp_path / "ew")]) == 0
+    with np.load(tmp_path / "ev" / "predictions.npz") as a, np.load(tmp_path / "ew" / "predictions.npz") as b:
+        np.testing.assert_array_equal(a["pred_traj"], b["pred_traj"])
+    assert cli.main(["export-weights", "--checkpoint", run["last_checkpoint"], "--out", str(tmp_path / "w.pt")]) == 2
+    (tmp_path / "bad.safetensors").write_bytes(b"\x08\x00\x00\x00\x00\x00\x00\x00{}garbage")
+    capsys.readouterr()
+    assert cli.main(["eval", "--checkpoint", str(tmp_path / "bad.safetensors"), "--infos", val]) == 2
+    assert "bad.safetensors" in capsys.readouterr().err
+
+
+class _RunsACommand:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):  # what a crafted checkpoint does: call a function while loading
+        import shutil
+
+        return (shutil.copyfile, (__file__, self.marker))
+
+
+def test_a_checkpoint_that_would_run_code_is_refused_and_an_old_one_upgrades(train_infos, infos, tmp_path, capsys):
+    run = train(_cfg(train_infos, tmp_path / "r", "max_steps=1"), log=lambda *_: None)
+    state = torch.load(run["last_checkpoint"], weights_only=True)
+    marker, evil = tmp_path / "it_ran", tmp_path / "evil.pt"
+    torch.save({**state, "ema": _RunsACommand(marker)}, evil)
+    assert cli.main(["eval", "--checkpoint", str(evil), "--infos", str(infos[2]["val"]), "--out", str(tmp_path / "e")]) == 2
+    err = capsys.readouterr().err
+    assert "evil.pt" in err and "was not loaded" in err and "Traceback" not in err
+    assert not marker.exists() and not (tmp_path / "e").exists()
+    # A checkpoint of an earlier echop (numpy's RNG state as numpy's own tuple) is refused with the way out;
+    # upgraded (only with --trust), it loads safely and resumes.
+    old = tmp_path / "old.pt"
+    torch.save({**state, "rng": {**state["rng"], "numpy": np.random.get_state()}}, old)
+    with pytest.raises(CheckpointError, match="upgrade-checkpoint --trust"):
+        load_checkpoint(old)
+    assert cli.main(["upgrade-checkpoint", str(old)]) == 2 and "--trust" in capsys.readouterr().err
+    assert cli.main(["upgrade-checkpoint", "--trust", str(old)]) == 0
+    assert load_checkpoint(old)["step"] == 1
+    assert train(_cfg(train_infos, tmp_path / "r", "max_steps=2"), resume=str(old), log=lambda *_: None)["steps"] == 2
 
 
 def test_bev_spread_is_zero_for_a_collapsed_bev_and_one_for_opposite_bevs():
