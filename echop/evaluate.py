@@ -18,12 +18,13 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from .checkpoint import load_model
 from .data.dataset import PlanningDataset, collate, subset_indices
 from .data.infos import NAME_MAPPING, PC_RANGE, load_infos
+from .errors import InputError
 from .labels import COMMANDS
 from .metrics import aggregate, markdown_table, per_step
 from .model.echop import EchoP
-from .checkpoint import load_model
 
 
 def agent_futures(info: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -92,12 +93,20 @@ def evaluate(checkpoint: str, infos_path: str | None, out_dir: str, weights: str
              subset: int = 0, log=print) -> dict:
     """Score ``checkpoint`` on the infos (the first ``max_samples``; of those, ``subset`` samples spread
     evenly, as ``echop train subset=N`` picks them)."""
+    if max_samples < 0 or subset < 0:
+        raise InputError(f"--max-samples and --subset count samples (0: all); got {max_samples} and {subset}")
     model, cfg = load_model(checkpoint, weights)
-    all_infos, _ = load_infos(infos_path or cfg.val_infos)
+    infos_path = infos_path or cfg.val_infos
+    if not infos_path:
+        raise InputError(f"{checkpoint} names no val_infos: pass --infos")
+    all_infos, _ = load_infos(infos_path)
     if max_samples:
         all_infos = all_infos[:max_samples]
     indices = subset_indices(all_infos, subset)
     infos = [all_infos[i] for i in indices]  # the scored samples
+    if not any(bool(info["fut_valid_flag"]) for info in infos):
+        raise InputError(f"{infos_path}: none of the {len(infos)} samples chosen has a complete 3 s future "
+                         f"(fut_valid_flag): nothing to score")
     ds = PlanningDataset(all_infos, cfg.data, train=False, seed=cfg.seed, indices=indices)
     loader = DataLoader(ds, batch_size=1, shuffle=False, num_workers=cfg.workers, collate_fn=collate)
     preds, consistency, bev_sum, bev_sq = [], [], 0.0, 0.0

@@ -126,8 +126,12 @@ def aggregate(l2: np.ndarray, col: np.ndarray, valid: np.ndarray) -> dict:
 
 
 def score(data: dict) -> dict:
-    """The metric for one prediction file (see the module docstring)."""
-    return aggregate(*per_step(data))
+    """The metric for one prediction file (see the module docstring); a file with no scorable sample is an
+    ``InputError``, not a table of NaNs."""
+    l2, col, valid = per_step(data)
+    if not valid.any():
+        raise InputError(f"no sample has all {l2.shape[1]} GT steps (gt_mask all 1): nothing to score")
+    return aggregate(l2, col, valid)
 
 
 def markdown_table(rows: dict[str, dict]) -> str:

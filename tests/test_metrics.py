@@ -103,3 +103,7 @@ def test_bad_input_and_the_command(tmp_path, capsys):
     assert json.loads((tmp_path / "m.json").read_text())["vad"]["L2"]["avg"] == 0.0
     np.savez(tmp_path / "bad.npz", pred_traj=d["pred_traj"])
     assert cli.main(["score", str(tmp_path / "bad.npz")]) == 2 and "missing key" in capsys.readouterr().err
+    # Nothing to score is an error, not a table of NaNs, and no JSON is written.
+    np.savez(tmp_path / "none.npz", **(d | {"gt_mask": np.zeros((1, 6))}))
+    assert cli.main(["score", str(tmp_path / "none.npz"), "--json", str(tmp_path / "none.json")]) == 2
+    assert "nothing to score" in capsys.readouterr().err and not (tmp_path / "none.json").exists()

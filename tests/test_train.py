@@ -115,6 +115,14 @@ def test_eval_writes_predictions_metrics_and_consistency(train_infos, infos, tmp
     with np.load(tmp_path / "ev" / "predictions.npz") as a, np.load(tmp_path / "ew" / "predictions.npz") as b:
         np.testing.assert_array_equal(a["pred_traj"], b["pred_traj"])
     assert cli.main(["export-weights", "--checkpoint", run["last_checkpoint"], "--out", str(tmp_path / "w.pt")]) == 2
+    for bad in (["--max-samples", "-1"], ["--subset", "-2"]):
+        assert cli.main(["eval", "--checkpoint", str(weights), "--infos", val, "--out", str(tmp_path / "x"), *bad]) == 2
+    data = pickle.loads(open(val, "rb").read())
+    ends = tmp_path / "scene_ends.pkl"  # only keyframes without a complete future
+    ends.write_bytes(pickle.dumps({**data, "infos": [i for i in data["infos"] if not i["fut_valid_flag"]]}))
+    capsys.readouterr()
+    assert cli.main(["eval", "--checkpoint", str(weights), "--infos", str(ends), "--out", str(tmp_path / "x")]) == 2
+    assert "nothing to score" in capsys.readouterr().err and not (tmp_path / "x").exists()
     (tmp_path / "bad.safetensors").write_bytes(b"\x08\x00\x00\x00\x00\x00\x00\x00{}garbage")
     capsys.readouterr()
     assert cli.main(["eval", "--checkpoint", str(tmp_path / "bad.safetensors"), "--infos", val]) == 2
