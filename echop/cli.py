@@ -126,7 +126,10 @@ def _ablate(args: argparse.Namespace) -> int:
 def _viz(args: argparse.Namespace) -> int:
     from .viz import visualize
 
-    samples = [int(s) for s in args.samples.split(",") if s]
+    try:
+        samples = [int(s) for s in args.samples.split(",") if s]
+    except ValueError:
+        raise InputError(f"--samples must be comma-separated info indices such as 0,10 (got {args.samples!r})") from None
     paths = visualize(args.checkpoint, args.data, args.out, samples, args.second, args.scene, args.version)
     print("\n".join(str(p) for p in paths))
     return 0

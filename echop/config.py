@@ -151,14 +151,94 @@ def parse_overrides(items: list[str]) -> dict:
     return out
 
 
+def _rules(c: TrainConfig):
+    """(key, ok, what is allowed) for every field with a range or a relation to another field."""
+    m, d, o, b = c.model, c.data, c.optim, c.model.backbone
+    two_positive = lambda v: len(v) == 2 and all(isinstance(x, int) and x > 0 for x in v)  # noqa: E731
+    pc = m.pc_range
+    return [
+        ("planner", c.planner in ("echop", "ego_mlp"), "'echop' or 'ego_mlp'"),
+        ("batch_size", c.batch_size >= 1, "an integer >= 1"),
+        ("workers", c.workers >= 0, "an integer >= 0"),
+        ("seed", c.seed >= 0, "an integer >= 0"),
+        ("amp", c.amp in ("bf16", "fp16", "none"), "'bf16', 'fp16' or 'none'"),
+        ("max_steps", c.max_steps >= 0, "an integer >= 0 (0: all epochs)"),
+        ("subset", c.subset >= 0, "an integer >= 0 (0: all samples)"),
+        ("save_every", c.save_every >= 0, "an integer >= 0 (0: at epoch ends only)"),
+        ("keep_last", c.keep_last >= 1, "an integer >= 1"),
+        ("max_nonfinite", c.max_nonfinite >= 1, "an integer >= 1"),
+        ("log_every", c.log_every >= 1, "an integer >= 1"),
+        ("optim.lr", o.lr > 0, "a number > 0"),
+        ("optim.weight_decay", o.weight_decay >= 0, "a number >= 0"),
+        ("optim.backbone_lr_mult", o.backbone_lr_mult >= 0, "a number >= 0"),
+        ("optim.warmup_iters", o.warmup_iters >= 0, "an integer >= 0"),
+        ("optim.warmup_ratio", 0 < o.warmup_ratio <= 1, "a number in (0, 1]"),
+        ("optim.min_lr_ratio", 0 <= o.min_lr_ratio <= 1, "a number in [0, 1]"),
+        ("optim.grad_clip", o.grad_clip > 0, "a number > 0"),
+        ("optim.ema_decay", 0 <= o.ema_decay < 1, "a number in [0, 1)"),
+        ("optim.epochs", o.epochs >= 1, "an integer >= 1"),
+        ("data.image_size", two_positive(d.image_size), "two integers > 0, [width, height]"),
+        ("data.pad_divisor", d.pad_divisor >= 1, "an integer >= 1"),
+        ("data.history", d.history >= 0, "an integer >= 0"),
+        ("data.history_candidates", d.history_candidates >= d.history, f"an integer >= data.history ({d.history})"),
+        ("data.future_offset", d.future_offset >= 1, "an integer >= 1"),
+        ("data.grid_mask_prob", 0 <= d.grid_mask_prob <= 1, "a number in [0, 1]"),
+        ("data.on_corrupt", d.on_corrupt in ("fail", "skip"), "'fail' or 'skip'"),
+        ("model.image_size", two_positive(m.image_size) and tuple(m.image_size) == tuple(d.image_size),
+         f"two integers > 0 equal to data.image_size ({list(d.image_size)})"),
+        ("model.heads", m.heads >= 1, "an integer >= 1"),
+        ("model.dim", m.dim >= 2 and m.dim % m.heads == 0 and m.dim % 2 == 0,
+         f"an even multiple of model.heads ({m.heads}): the heads split it, the BEV's row and column positions halve it"),
+        ("model.ffn", m.ffn >= 1, "an integer >= 1"),
+        ("model.bev_h", m.bev_h >= 1, "an integer >= 1"),
+        ("model.bev_w", m.bev_w >= 1, "an integer >= 1"),
+        ("model.pc_range", len(pc) == 6 and pc[0] < pc[3] and pc[1] < pc[4] and pc[2] < pc[5],
+         "six numbers [x0, y0, z0, x1, y1, z1] with x0 < x1, y0 < y1, z0 < z1"),
+        ("model.encoder_layers", m.encoder_layers >= 1, "an integer >= 1"),
+        ("model.tsa_points", m.tsa_points >= 1, "an integer >= 1"),
+        ("model.pillar_heights", m.pillar_heights >= 1, "an integer >= 1"),
+        ("model.sca_points", m.sca_points >= 1 and m.sca_points % m.pillar_heights == 0,
+         f"a multiple of model.pillar_heights ({m.pillar_heights})"),
+        ("model.num_tokens", m.num_tokens >= 1, "an integer >= 1"),
+        ("model.latent_layers", m.latent_layers >= 0, "an integer >= 0"),
+        ("model.world_model_layers", m.world_model_layers >= 1, "an integer >= 1"),
+        ("model.steps", m.steps == 6, "6 (the labels and metrics use 6 steps at 2 Hz)"),
+        ("model.num_commands", m.num_commands == 3, "3 (right, left, straight)"),
+        ("model.num_cams", m.num_cams == 6, "6 (the nuScenes rig)"),
+        ("model.dropout", 0 <= m.dropout < 1, "a number in [0, 1)"),
+        ("model.world_model_grad", 0 <= m.world_model_grad <= 1, "a number in [0, 1]"),
+        ("model.loss.traj", m.loss.traj >= 0, "a number >= 0"),
+        ("model.loss.futbev", m.loss.futbev >= 0, "a number >= 0"),
+        ("model.loss.curbev", m.loss.curbev >= 0, "a number >= 0"),
+        ("model.backbone.depth", b.depth in (18, 34, 50, 101), "18, 34, 50 or 101"),
+        ("model.backbone.out_channels", b.out_channels == m.dim, f"equal to model.dim ({m.dim})"),
+        ("model.backbone.frozen_stages", 0 <= b.frozen_stages <= 4, "an integer in 0..4"),
+    ]
+
+
+def validate(cfg: TrainConfig) -> TrainConfig:
+    """Every range and relation between fields, checked before any work starts: a ``ConfigError`` that names
+    each bad key, its value and what is allowed."""
+    bad = [f"{key}={get(cfg, key)!r} (allowed: {allowed})" for key, ok, allowed in _rules(cfg) if not ok]
+    if bad:
+        raise ConfigError("bad config value(s): " + "; ".join(bad))
+    return cfg
+
+
 def load(preset_name: str, yaml_file: str | None = None, overrides: list[str] | None = None) -> TrainConfig:
+    """A preset, then the YAML file's values, then the ``key=value`` overrides; validated."""
     cfg = preset(preset_name)
     if yaml_file:
-        data = yaml.safe_load(Path(yaml_file).read_text()) or {}
+        if not Path(yaml_file).is_file():
+            raise ConfigError(f"config file {yaml_file} does not exist")
+        try:
+            data = yaml.safe_load(Path(yaml_file).read_text()) or {}
+        except yaml.YAMLError as e:
+            raise ConfigError(f"config file {yaml_file} is not valid YAML ({str(e).splitlines()[0]})") from None
         if not isinstance(data, dict):
             raise ConfigError(f"{yaml_file} must hold a mapping of config keys")
         cfg = apply(cfg, data)
-    return apply(cfg, parse_overrides(overrides or []))
+    return validate(apply(cfg, parse_overrides(overrides or [])))
 
 
 def to_dict(cfg) -> dict:
@@ -166,5 +246,7 @@ def to_dict(cfg) -> dict:
 
 
 def from_dict(data: dict) -> TrainConfig:
-    """Rebuild a config saved in a checkpoint (missing fields take today's defaults)."""
-    return apply(TrainConfig(), data)
+    """Rebuild a config saved in a checkpoint (missing fields take today's defaults); validated."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"a saved config must be a mapping of config keys, got {type(data).__name__}")
+    return validate(apply(TrainConfig(), data))

@@ -26,7 +26,7 @@ import numpy as np
 from .ablate import ABLATIONS
 from .labels import COMMANDS
 from .report import write_report
-from .stages import VERSION, drop_stale_runs, ensure_dataset, ensure_evaluated, ensure_infos, ensure_trained
+from .stages import VERSION, check_settings, drop_stale_runs, ensure_dataset, ensure_evaluated, ensure_infos, ensure_trained
 
 # The trained models, in training order: the ego-status baseline (no camera), then the ablation runner's
 # definitions of SSR (no cycle, SSR's own λ_futbev = 1.0) and EchoP. Run folders are the lower-case names.
@@ -52,6 +52,9 @@ class DemoConfig:
     epochs: int = 2  # 960 steps of batch 1
     seed: int = 0
     save_every: int = 50
+
+    def validate(self) -> None:
+        check_settings(self.scenes, self.epochs, self.traffic, self.seed)
 
     def synth(self):
         from .synth.generate import SynthConfig
@@ -87,6 +90,7 @@ def demo(cfg: DemoConfig = DemoConfig(), log=print) -> Path:
     from .data.infos import load_infos
     from .viz import training_curves, visualize
 
+    cfg.validate()
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     root = ensure_dataset(cfg.synth(), log)

@@ -22,6 +22,18 @@ from .errors import InputError
 VERSION = "v1.0-synth"
 
 
+def check_settings(scenes: int, epochs: int, traffic: float, seed: int) -> None:
+    """The demo's and the study's own arguments, checked before anything is written."""
+    if scenes < 5:
+        raise InputError(f"--scenes must be at least 5, so that the val split has a scene (got {scenes})")
+    if epochs < 1:
+        raise InputError(f"--epochs must be at least 1 (got {epochs})")
+    if not 0.1 <= traffic <= 5:
+        raise InputError(f"--traffic must be between 0.1 and 5 (got {traffic})")
+    if seed < 0:
+        raise InputError(f"--seed must be >= 0 (got {seed})")
+
+
 def read_json(path: Path) -> dict | None:
     """The JSON object in ``path``, or None when it is missing or was cut short by an interruption."""
     try:

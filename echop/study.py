@@ -19,7 +19,7 @@ import numpy as np
 
 from .ablate import ABLATIONS
 from .errors import InputError
-from .stages import VERSION, drop_stale_runs, ensure_dataset, ensure_evaluated, ensure_infos, ensure_trained
+from .stages import VERSION, check_settings, drop_stale_runs, ensure_dataset, ensure_evaluated, ensure_infos, ensure_trained
 
 MODELS = {"SSR": ABLATIONS["SSR (no CFC, λ_futbev=1.0)"], "EchoP": ABLATIONS["EchoP (CFC)"]}
 # (label, path in metrics.json, format); lower is better for each.
@@ -44,10 +44,7 @@ class StudyConfig:
     def validate(self) -> None:
         if len(self.seeds) < 2 or len(set(self.seeds)) != len(self.seeds):
             raise InputError(f"--seeds needs at least two different seeds for a standard deviation (got {list(self.seeds)})")
-        if self.scenes < 5:
-            raise InputError(f"--scenes must be at least 5, so that the val split has a scene (got {self.scenes})")
-        if self.epochs < 1:
-            raise InputError(f"--epochs must be at least 1 (got {self.epochs})")
+        check_settings(self.scenes, self.epochs, self.traffic, min(self.seeds))
 
     def synth(self):
         from .synth.generate import SynthConfig

@@ -169,12 +169,12 @@ def visualize(checkpoint: str, data: str, out_dir: str, samples: list[int], seco
     """Plan with one (or two) checkpoints on the chosen samples and write their BEV figure and camera mosaic;
     with ``scene``, also a GIF of that scene. ``data``: an info pickle or a nuScenes dataroot."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     infos = load_infos_for(data, out, version)
     bad = [i for i in samples if not 0 <= i < len(infos)]
     if bad:
         raise InputError(f"sample index {bad[0]} out of range (0..{len(infos) - 1})")
     planners = Planners([checkpoint] + ([second] if second else []), infos)
+    out.mkdir(parents=True, exist_ok=True)  # only once the inputs are known to be good
     written = []
     for i in samples:
         plans = planners(i)

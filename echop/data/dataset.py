@@ -84,10 +84,6 @@ class DataConfig:
     on_corrupt: str = "fail"  # "fail": raise; "skip": drop the sample from its batch and count it
     wrap_yaw_delta: bool = False  # wrap the can_bus yaw delta [17] into [-180, 180) deg (False: BEVFormer's jumps)
 
-    def __post_init__(self):
-        if self.on_corrupt not in ("fail", "skip"):
-            raise ValueError(f"data.on_corrupt must be 'fail' or 'skip', got {self.on_corrupt!r}")
-
 
 class CorruptSample(EchopError, RuntimeError):
     """An image of a sample could not be read; names the sample token and the file."""
