@@ -194,3 +194,64 @@ def test_override_types_are_coerced():
     assert cfg.optim.lr == 1e-3 and isinstance(cfg.optim.lr, float) and cfg.data.image_size == (320, 180)
     with pytest.raises(KeyError, match="expects a bool"):
         load("tiny", None, ["model.cfc=maybe"])
+
+
+def test_sigkill_mid_epoch_then_resume_is_exact(train_infos, tmp_path):
+    """kill -9 (no Ctrl-C handler runs): the last checkpoint on disk resumes to the same weights as a run that
+    was never interrupted."""
+    args = [f"train_infos={train_infos}", "data.photometric=true", "max_steps=6", "save_every=1", "keep_last=2"]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as in the subprocess: the same float summation order
+    try:
+        _sigkill_and_resume(args, tmp_path)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _sigkill_and_resume(args, tmp_path):
+    import signal
+    import time
+
+    straight = train(load("tiny", None, [*args, f"run_dir={tmp_path / 'straight'}"]), log=lambda *_: None)
+    run = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "echop.cli", "train", "--preset", "tiny", *args, f"run_dir={run}"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    deadline = time.time() + 240
+    while not (run / "checkpoints" / "step_0000003.pt").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    assert proc.wait() == -signal.SIGKILL  # killed, not finished
+    last = sorted((run / "checkpoints").glob("step_*.pt"))[-1]
+    assert 3 <= load_checkpoint(last)["step"] < 6
+    resumed = train(load("tiny", None, [*args, f"run_dir={run}"]), resume=str(last), log=lambda *_: None)
+    a, b = load_checkpoint(straight["last_checkpoint"]), load_checkpoint(resumed["last_checkpoint"])
+    assert a["step"] == b["step"] == 6
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+
+
+def test_a_checkpoint_write_killed_midway_leaves_the_previous_one_loadable(train_infos, tmp_path):
+    """The process dies (SIGKILL) while writing its second checkpoint: half a file is on disk, under a temporary
+    name; the first checkpoint still loads and resumes, and nothing mistakes the fragment for a checkpoint."""
+    run = tmp_path / "r"
+    script = (
+        "import os, signal, torch\n"
+        "calls, real_save = [], torch.save\n"
+        "def save(obj, f):\n"
+        "    calls.append(f)\n"
+        "    if len(calls) == 2:\n"
+        "        open(f, 'wb').write(b'half a checkpoint')\n"
+        "        os.kill(os.getpid(), signal.SIGKILL)\n"
+        "    real_save(obj, f)\n"
+        "torch.save = save\n"
+        "from echop import cli\n"
+        f"cli.main(['train', '--preset', 'tiny', 'train_infos={train_infos}', 'run_dir={run}', 'max_steps=3', 'save_every=1'])\n")
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300,
+                         env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert res.returncode == -9, res.stderr[-2000:]
+    files = sorted(p.name for p in (run / "checkpoints").iterdir())
+    assert files[0].startswith(".step_0000002.pt.tmp-") and files[1:] == ["step_0000001.pt"], files
+    assert load_checkpoint(run / "checkpoints" / "step_0000001.pt")["step"] == 1
+    resumed = train(_cfg(train_infos, run, "max_steps=3"), resume=str(run / "checkpoints" / "step_0000001.pt"),
+                    log=lambda *_: None)
+    assert resumed["steps"] == 3 and load_checkpoint(resumed["last_checkpoint"])["step"] == 3
