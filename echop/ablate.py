@@ -39,12 +39,12 @@ def ablate(preset: str, out_dir: str, overrides: list[str], only: list[str] | No
     unknown = [n for n in names if n not in ABLATIONS]
     if unknown:
         raise InputError(f"unknown ablation(s) {unknown}; choose from {list(ABLATIONS)}")
+    cfgs = {name: load(preset, None, [*overrides, *ABLATIONS[name], f"run_dir={out / f'run{i}'}"])  # all checked first
+            for i, name in enumerate(names)}
     results = {}
-    for i, name in enumerate(names):
-        run = out / f"run{i}"
-        cfg = load(preset, None, [*overrides, *ABLATIONS[name], f"run_dir={run}"])
+    for name, cfg in cfgs.items():
         summary = train(cfg, log=log)
-        results[name] = evaluate(summary["last_checkpoint"], cfg.val_infos, str(run / "eval"), log=lambda *_: None)
+        results[name] = evaluate(summary["last_checkpoint"], cfg.val_infos, str(Path(cfg.run_dir) / "eval"), log=lambda *_: None)
     lines = ["| configuration | L2 avg UniAD (m) | CR avg UniAD (%) | L2 avg VAD (m) | CR avg VAD (%) | L_curbev | "
              "plan spread | final x right / left (m) | BEV spread |", "|---|---|---|---|---|---|---|---|---|"]
     for name, m in results.items():
