@@ -236,3 +236,46 @@ def test_tsa_value_is_the_layer0_query_when_a_previous_bev_exists():
         enc(feats, l2i, can, (96, 160))
         torch.testing.assert_close(seen["value"][1], seen["input"][0])
         assert not torch.allclose(seen["value"][1], first[0])
+
+
+def test_the_echo_pass_plans_with_the_reversed_command_from_the_predicted_future():
+    """A training forward calls ``plan`` twice: on B_t with the command, then (the echo) on the world model's
+    predicted future with right <-> left swapped, straight kept, and the echo's own waypoint queries."""
+    torch.manual_seed(0)
+    model = build("tiny").train()
+    calls, plan, world = [], model.plan, model.world.forward
+
+    def spy_plan(bev, cmd, queries):
+        calls.append((bev, cmd.clone(), queries))
+        return plan(bev, cmd, queries)
+
+    futures = []
+
+    def spy_world(*a, **k):
+        futures.append(world(*a, **k))
+        return futures[-1]
+
+    model.plan, model.world.forward = spy_plan, spy_world
+    out = model(make_batch(model.cfg, B=3))  # commands right, left, straight
+    assert len(calls) == 2
+    (bev0, cmd0, q0), (bev1, cmd1, q1) = calls
+    assert bev0 is out["bev"] and cmd0.tolist() == [0, 1, 2] and q0 is model.waypoints
+    assert bev1 is futures[0] and cmd1.tolist() == [1, 0, 2] and q1 is model.echo_waypoints
+    model.eval()
+    calls.clear()
+    model(make_batch(model.cfg, B=3))
+    assert len(calls) == 1  # inference: no echo
+
+
+def test_consistency_is_the_cycle_computed_by_hand():
+    torch.manual_seed(0)
+    model = build("tiny").eval()
+    bev, cmd = torch.randn(2, 16 * 16, 128), torch.tensor([0, 2])
+    with torch.no_grad():
+        trajs, s, _ = model.plan(bev, cmd, model.waypoints)
+        fut = model.world(s, trajs[torch.arange(2), cmd], original=bev)
+        rev = torch.tensor([1, 2])  # right -> left, straight -> straight
+        e_trajs, e_s, _ = model.plan(fut, rev, model.echo_waypoints)
+        cur = model.world(e_s, e_trajs[torch.arange(2), rev], original=fut)
+        expected = ((cur - bev) ** 2).flatten(1).mean(1)
+    torch.testing.assert_close(model.consistency(bev, cmd), expected)
