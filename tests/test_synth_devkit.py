@@ -63,8 +63,10 @@ def test_sensor_files_and_calibration(nusc):
             assert K[0, 0] == pytest.approx(1266.417 * TINY["width"] / 1600, rel=0.02) or sd["channel"] != "CAM_FRONT"
     lidar_sd = nusc.get("sample_data", nusc.sample[0]["data"]["LIDAR_TOP"])
     pc = LidarPointCloud.from_file(f"{nusc.dataroot}/{lidar_sd['filename']}")
-    assert pc.points.shape[0] == 4 and pc.points.shape[1] > 1000
-    assert np.abs(pc.points[2]).max() < 10.0  # ground ~1.8 m below the sensor
+    assert pc.points.shape[1] > 1000 and np.abs(pc.points[2]).max() < 10.0
+    # The road returns: the most common height is the ground, 1.84 m below the roof sensor (LIDAR_TRANSLATION).
+    counts, edges = np.histogram(pc.points[2], bins=np.arange(-5.0, 5.01, 0.1))
+    assert -1.84 == pytest.approx(edges[np.argmax(counts)] + 0.05, abs=0.15)
     ann = nusc.sample_annotation[len(nusc.sample_annotation) // 2]
     assert np.isfinite(nusc.box_velocity(ann["token"])).all() or not (ann["prev"] or ann["next"])
 
@@ -78,8 +80,10 @@ def test_map_expansion_and_can_bus(tiny_dataset, nusc):
         tokens = [lane["token"] for lane in m.lane[:3]]
         assert all(len(v) > 1 for v in m.discretize_lanes(tokens, 1.0).values())
     assert NuScenesMap(str(root), "singapore-onenorth").ped_crossing  # the intersection has zebra crossings
-    layers = {n: len(getattr(NuScenesMap(str(root), "boston-seaport"), n)) for n in ("lane_divider", "road_divider")}
-    assert layers["lane_divider"] > 0
+    # Dividers by direction: the highway's lanes all run one way, the intersection's roads carry both.
+    highway, crossing = NuScenesMap(str(root), "boston-seaport"), NuScenesMap(str(root), "singapore-onenorth")
+    assert highway.lane_divider and not highway.road_divider
+    assert crossing.road_divider and crossing.lane_divider
     can = NuScenesCanBus(dataroot=str(root))
     for scene in nusc.scene:
         pose = can.get_messages(scene["name"], "pose")

@@ -173,7 +173,7 @@ def test_ego_mlp_baseline_trains_with_the_same_engine(train_infos, infos, tmp_pa
     cfg = _cfg(train_infos, tmp_path / "mlp", "planner=ego_mlp", "max_steps=20", "optim.lr=1e-3", "optim.warmup_iters=1")
     run = train(cfg, log=lambda *_: None)
     losses = [h["traj"] for h in run["losses"]]
-    assert np.mean(losses[-5:]) < np.mean(losses[:5])  # it learns
+    assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:5])  # it learns: 0.48 -> 0.19 m when written
     assert cli.main(["eval", "--checkpoint", run["last_checkpoint"], "--infos", str(infos[2]["val"]),
                      "--out", str(tmp_path / "mlp_eval")]) == 0
     assert "| ego-status MLP |" in capsys.readouterr().out
