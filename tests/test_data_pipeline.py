@@ -109,19 +109,49 @@ def test_lidar2img_agrees_with_the_devkit_and_hits_vehicles(infos, nusc):
 
 
 def test_history_is_same_scene_and_never_future(infos):
+    """The queue, pinned: eval takes the two keyframes before, a scene start repeats the scene's first frame,
+    training picks distinct earlier frames of the same scene, and the images are those frames' images."""
     train, _, _ = infos
-    for is_train in (True, False):
-        ds = PlanningDataset(train, DataConfig(), train=is_train)
-        rng = np.random.default_rng(0)
-        for idx in range(len(train)):
-            q = ds.queue_indices(idx, rng)
-            assert len(q) == 3 and q[-1] == idx
-            assert all(i <= idx and train[i]["scene_token"] == train[idx]["scene_token"] for i in q)
-            assert q == sorted(q)
-            if train[idx]["frame_idx"] == 0:
-                assert q == [idx, idx, idx]
-            f = ds.future_index(idx)
-            assert f is None or (f == idx + 3 and train[f]["scene_token"] == train[idx]["scene_token"])
+    first = {}  # scene -> index of its first keyframe
+    for i, info in enumerate(train):
+        first.setdefault(info["scene_token"], i)
+    ev, tr = PlanningDataset(train, DataConfig(), train=False), PlanningDataset(train, DataConfig(), train=True)
+    rng = np.random.default_rng(0)
+    for idx, info in enumerate(train):
+        start, k = first[info["scene_token"]], train[idx]["frame_idx"]
+        assert k == idx - start
+        assert ev.queue_indices(idx, rng) == [max(idx - 2, start), max(idx - 1, start), idx]
+        for _ in range(5):
+            q = tr.queue_indices(idx, rng)
+            assert q[-1] == idx and all(start <= i <= idx for i in q) and q == sorted(q)
+            assert all(idx - 3 <= i for i in q)  # from the 3 candidates before
+            if k >= 3:
+                assert len(set(q)) == 3, q  # distinct earlier frames
+        f = ev.future_index(idx)
+        assert f == (idx + 3 if idx + 3 < len(train) and train[idx + 3]["scene_token"] == info["scene_token"] else None)
+    # The images of queue slot k are the images of infos[queue[k]], loaded on their own.
+    cfg = DataConfig(image_size=(160, 90))
+    ds, idx = PlanningDataset(train, cfg, train=False), start + 5
+    item = ds[idx]
+    for slot, i in enumerate(ds.queue_indices(idx, rng)):
+        alone = PlanningDataset(train, cfg, train=False, indices=[i])._load_images(train[i], None, train[i]["token"])[0]
+        assert torch.equal(item["img"][slot], alone), slot
+    assert not torch.equal(item["img"][0], item["img"][2])
+
+
+def test_eval_plans_do_not_see_the_future_frame(infos):
+    from echop.model.echop import build
+
+    train, _, _ = infos
+    ds = PlanningDataset(train, DataConfig(image_size=(128, 64)), train=False)
+    batch = collate([ds[5]])
+    torch.manual_seed(0)
+    model = build("tiny").eval()
+    with torch.no_grad():
+        plan = model(batch)["trajs"]
+        noisy = dict(batch, future_img=torch.randn_like(batch["future_img"]),
+                     future_lidar2img=torch.randn_like(batch["future_lidar2img"]), future_can_bus=torch.randn(1, 18))
+        assert torch.equal(model(noisy)["trajs"], plan)
 
 
 def test_items_loader_and_determinism(infos):
