@@ -279,3 +279,24 @@ def test_consistency_is_the_cycle_computed_by_hand():
         cur = model.world(e_s, e_trajs[torch.arange(2), rev], original=fut)
         expected = ((cur - bev) ** 2).flatten(1).mean(1)
     torch.testing.assert_close(model.consistency(bev, cmd), expected)
+
+
+def test_tsa_shift_brings_the_previous_bev_onto_the_same_world_cell():
+    """The ego moves by d in the global frame (can_bus[0:2], heading can_bus[16]): a world point seen at lidar
+    position p now was at p + (the motion expressed in the current frame), so the previous BEV is sampled at the
+    reference point shifted by that much (normalised by the BEV's extent): forward motion shifts +y, motion to
+    the left (-x in the lidar frame, x right) shifts -x, whatever the heading."""
+    import math
+
+    from echop.model.bev_encoder import BEVEncoder
+    from echop.model.echop import PC_RANGE
+
+    enc = BEVEncoder(dim=16, bev_h=4, bev_w=4, pc_range=PC_RANGE, layers=1, heads=2, ffn=32, tsa_points=2, sca_points=4,
+                     num_z=2, num_cams=2)
+    x0, y0, _, x1, y1, _ = PC_RANGE
+    for yaw in (0.0, 0.7, -2.5, math.pi):
+        for direction, d, expected in ((0.0, 3.0, (0.0, 3.0 / (y1 - y0))), (math.pi / 2, 2.0, (-2.0 / (x1 - x0), 0.0))):
+            can = torch.zeros(1, 18)
+            can[0, 0], can[0, 1] = d * math.cos(yaw + direction), d * math.sin(yaw + direction)
+            can[0, 16] = yaw
+            torch.testing.assert_close(enc.ego_shift(can)[0], torch.tensor(expected), atol=1e-5, rtol=0)
