@@ -107,3 +107,50 @@ def test_bad_input_and_the_command(tmp_path, capsys):
     np.savez(tmp_path / "none.npz", **(d | {"gt_mask": np.zeros((1, 6))}))
     assert cli.main(["score", str(tmp_path / "none.npz"), "--json", str(tmp_path / "none.json")]) == 2
     assert "nothing to score" in capsys.readouterr().err and not (tmp_path / "none.json").exists()
+
+
+def test_evaluation_boxes_are_the_devkits_and_a_box_on_the_plan_collides_at_that_step(nusc, infos):
+    """End to end: the scored agents' future boxes that eval builds from the infos (x, y, yaw, l, w in the
+    current LiDAR frame) are the devkit's own boxes of those annotations, moved into that frame; and a devkit
+    box put on the plan at one step makes exactly that step collide."""
+    from pyquaternion import Quaternion
+
+    from echop.evaluate import agent_futures
+
+    _, val, _ = infos
+
+    def in_lidar(box, info):
+        box.translate(-np.asarray(info["ego2global_translation"])), box.rotate(Quaternion(info["ego2global_rotation"]).inverse)
+        box.translate(-np.asarray(info["lidar2ego_translation"])), box.rotate(Quaternion(info["lidar2ego_rotation"]).inverse)
+        return np.array([*box.center[:2], box.orientation.yaw_pitch_roll[0], box.wlh[1], box.wlh[0]])
+
+    checked = 0
+    for info in val:
+        fut, mask, names = agent_futures(info)
+        if not mask.any():
+            continue
+        devkit = {t: [] for t in range(6)}  # every annotation's box t + 1 keyframes ahead, in this frame
+        for ann in nusc.get("sample", info["token"])["anns"]:
+            a = nusc.get("sample_annotation", ann)
+            for t in range(6):
+                if not a["next"]:
+                    break
+                a = nusc.get("sample_annotation", a["next"])
+                devkit[t].append(in_lidar(nusc.get_box(a["token"]), info))
+        for t, agent in zip(*np.nonzero(mask)):
+            ref = np.array(devkit[t])
+            d = np.abs(ref - fut[t, agent])
+            d[:, 2] = np.abs((d[:, 2] + np.pi) % (2 * np.pi) - np.pi)  # yaw, wrapped
+            assert d.max(1).min() < 1e-3, (info["token"], t, agent, fut[t, agent], ref[np.argmin(d.max(1))])
+            checked += 1
+    assert checked > 20
+    # A devkit box (real size and heading) centred on the plan at 2 s only: exactly that step collides.
+    box = fut[t, agent].copy()
+    plan = STRAIGHT + np.array([4.0, 0.0])  # 4 m to the right of the GT, clear of the GT's footprint
+    d = case()
+    d["pred_traj"][0] = plan
+    box[:2] = plan[3]
+    d["agent_fut_box"][0, 3, 0], d["agent_fut_mask"][0, 3, 0], d["agent_category"][0, 0] = box, 1, names[agent]
+    r = score(d)
+    assert r["uniad"]["CR"]["2s"] == 100.0 and r["uniad"]["CR"]["1s"] == 0.0 and r["uniad"]["CR"]["3s"] == 0.0
+    assert r["uniad"]["collisions"]["2s"] == [1, 1] and r["vad"]["collisions"]["3s"] == [1, 6]
