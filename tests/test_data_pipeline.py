@@ -304,3 +304,48 @@ def test_an_info_file_in_vads_layout_loads(infos, tmp_path):
         assert meta == {"version": "v1.0-trainval"} and len(loaded) == len(ours)
         np.testing.assert_array_equal(loaded[3]["gt_ego_fut_trajs"], ours[3]["gt_ego_fut_trajs"])
         assert loaded[3]["timestamp"] == ours[3]["timestamp"] and list(loaded[0]["gt_names"]) == ["car", "pedestrian"]
+
+
+def test_the_encoders_pillars_land_where_the_devkit_projects_them(infos, nusc):
+    """Spatial cross-attention's geometry: each BEV cell's pillar points, projected by
+    ``BEVEncoder.pillars_in_cameras`` with the dataset's lidar2img, against the devkit's own chain (LiDAR ->
+    ego -> global -> ego at the camera's time -> camera -> ``view_points``), and its visibility flag."""
+    from echop.model.bev_encoder import BEVEncoder
+    from echop.model.echop import PC_RANGE
+
+    train, _, _ = infos
+    cfg = DataConfig(image_size=(160, 90))
+    ds, idx = PlanningDataset(train, cfg, train=False), 4
+    info, item = train[idx], ds[idx]
+    enc = BEVEncoder(dim=16, bev_h=8, bev_w=8, pc_range=PC_RANGE, layers=1, heads=2, ffn=32, tsa_points=2, sca_points=4,
+                     num_z=2, num_cams=6).double()
+    H, W = item["img"].shape[-2:]  # padded
+    uv, visible = enc.pillars_in_cameras(item["lidar2img"][-1][None].double(), (H, W))
+    xy = (enc.ref_2d.double() * torch.tensor([PC_RANGE[3] - PC_RANGE[0], PC_RANGE[4] - PC_RANGE[1]]).double()
+          + torch.tensor(PC_RANGE[:2]).double()).numpy()  # [HW, 2] cell centres, lidar frame
+    zs = PC_RANGE[2] + (np.arange(2) + 0.5) / 2 * (PC_RANGE[5] - PC_RANGE[2])
+    sample = nusc.get("sample", info["token"])
+    lidar = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+    l_cs, l_pose = nusc.get("calibrated_sensor", lidar["calibrated_sensor_token"]), nusc.get("ego_pose", lidar["ego_pose_token"])
+    seen = 0
+    for n, cam in enumerate(CAMERAS):
+        sd = nusc.get("sample_data", sample["data"][cam])
+        c_cs, c_pose = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"]), nusc.get("ego_pose", sd["ego_pose_token"])
+        for z_i, z in enumerate(zs):
+            p = np.stack([xy[:, 0], xy[:, 1], np.full(len(xy), z)])  # [3, HW] lidar
+            p = Quaternion(l_cs["rotation"]).rotation_matrix @ p + np.array(l_cs["translation"])[:, None]
+            p = Quaternion(l_pose["rotation"]).rotation_matrix @ p + np.array(l_pose["translation"])[:, None]
+            p = Quaternion(c_pose["rotation"]).rotation_matrix.T @ (p - np.array(c_pose["translation"])[:, None])
+            p = Quaternion(c_cs["rotation"]).rotation_matrix.T @ (p - np.array(c_cs["translation"])[:, None])
+            depth = p[2]
+            px = view_points(p, np.array(c_cs["camera_intrinsic"]), normalize=True)[:2]  # full-size pixels
+            px = px * np.array([[cfg.image_size[0] / sd["width"]], [cfg.image_size[1] / sd["height"]]])
+            inside = (depth > 1e-5) & (px[0] > 0) & (px[0] < W) & (px[1] > 0) & (px[1] < H)
+            got = uv[0, n, :, z_i].numpy() * np.array([W, H])
+            np.testing.assert_allclose(got[inside], px.T[inside], atol=1e-3)
+            assert visible[0, n][torch.from_numpy(inside)].all()
+            seen += int(inside.sum())
+    assert seen > 50
+    behind = (xy[:, 1] < -5) & (np.abs(xy[:, 0]) < 3)  # cells behind the ego
+    assert not visible[0, CAMERAS.index("CAM_FRONT")][torch.from_numpy(behind)].any()
+    assert visible[0, CAMERAS.index("CAM_BACK")][torch.from_numpy(behind)].all()
