@@ -26,13 +26,16 @@ def train_infos(infos):
     return str(infos[2]["train"])
 
 
-def test_resume_is_exact(train_infos, tmp_path):
-    straight = train(_cfg(train_infos, tmp_path / "a", "max_steps=4", "save_every=2"), log=lambda *_: None)
-    first = train(_cfg(train_infos, tmp_path / "b", "max_steps=2"), log=lambda *_: None)
-    resumed = train(_cfg(train_infos, tmp_path / "b", "max_steps=4"), resume=first["last_checkpoint"], log=lambda *_: None)
+@pytest.mark.parametrize("stop, end, extra", [(2, 4, []), (3, 6, ["subset=4", "workers=2"])],
+                         ids=["mid-epoch", "across an epoch boundary, with loader workers"])
+def test_resume_is_exact(train_infos, tmp_path, stop, end, extra):
+    straight = train(_cfg(train_infos, tmp_path / "a", f"max_steps={end}", "save_every=2", *extra), log=lambda *_: None)
+    first = train(_cfg(train_infos, tmp_path / "b", f"max_steps={stop}", *extra), log=lambda *_: None)
+    resumed = train(_cfg(train_infos, tmp_path / "b", f"max_steps={end}", *extra), resume=first["last_checkpoint"],
+                    log=lambda *_: None)
     assert [h["total"] for h in straight["losses"]] == [h["total"] for h in first["losses"] + resumed["losses"]]
     a, b = load_checkpoint(straight["last_checkpoint"]), load_checkpoint(resumed["last_checkpoint"])
-    assert a["step"] == b["step"] == 4
+    assert a["step"] == b["step"] == end and b["epoch"] == (1 if extra else 0)
     for k in a["model"]:
         assert torch.equal(a["model"][k], b["model"][k]), k
     for k in a["ema"]:
