@@ -68,15 +68,16 @@ def preset(name: str) -> TrainConfig:
 # and why: docs/why_the_planner_did_not_learn.md measures each one.
 SHORT_BUDGET = {
     "model.traj_norm": "the waypoint head regresses offsets standardised per command and step (training-set "
-                       "statistics), so each mode starts at its command's mean; in metres it starts near 0 and Adam "
-                       "needs thousands of steps before the modes turn apart",
-    "model.can_bus_norm": "can_bus is standardised before can_bus_mlp, whose closing LayerNorm otherwise divides out "
-                          "the ego's speed (doubling the motion moved the initial plan by 0.03 m)",
-    "model.world_model_grad": "the BEV losses train the world model and the echo pass but send no gradient into the "
-                              "encoder and the planned trajectory through the world model's inputs; at full strength "
-                              "they are ~350x L_traj's gradient and collapse the BEV in ~200 steps",
+                       "statistics), so each mode starts at its command's mean; without it the demo's right-turn "
+                       "plans end at +1.6 m instead of +4.7 m (GT +6.0 m)",
+    "model.can_bus_norm": "can_bus is standardised before can_bus_mlp; it helped at 32 channels, but at 128 the demo "
+                          "scores 1.16 m without it against 1.29 m with it (one seed): on only because the demo and "
+                          "the study were run with it",
+    "model.world_model_grad": "the BEV losses train the world model and, through the echo pass, the scene modules, but "
+                              "send no gradient into the encoder and the plan; at full strength they give the trunk "
+                              "~130x L_traj's gradient at initialisation and collapsed the BEV at 32 channels",
     "data.wrap_yaw_delta": "the can_bus yaw delta is wrapped into [-180, 180) deg; as released it jumps by 360 deg "
-                           "when the heading crosses 0, which would swamp can_bus_norm's statistics",
+                           "when the heading crosses 0 (on the demo: 1.29 m wrapped, 1.32 m not)",
 }
 
 

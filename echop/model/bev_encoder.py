@@ -146,8 +146,8 @@ class BEVEncoder(nn.Module):
                  select_visible: bool = True, shift_both: bool = True, can_bus_norm: bool = False):
         """``can_bus_norm``: standardise the 18 can_bus entries by the training set's mean and standard
         deviation (buffers ``can_bus_mean``/``can_bus_std``, set by :meth:`set_can_bus_stats`) before
-        ``can_bus_mlp``. As released (False) the raw values go in; the MLP's closing LayerNorm then divides
-        out the common scale of the motion entries, so that the embedding hardly changes with speed."""
+        ``can_bus_mlp``. As released (False) the raw values go in (docs/why_the_planner_did_not_learn.md
+        measures both)."""
         super().__init__()
         self.dim, self.bev_h, self.bev_w, self.pc_range, self.num_z = dim, bev_h, bev_w, pc_range, num_z
         self.bev_embedding = nn.Parameter(torch.randn(bev_h * bev_w, dim))

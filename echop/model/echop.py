@@ -80,8 +80,8 @@ def paper() -> ModelConfig:
 def tiny() -> ModelConfig:
     """A CPU-sized model for tests and the demo: ResNet-18 frozen (only the FPN trains), 128x64 images, a
     16x16 BEV, one layer per stage. 128 channels keep the ego status that can_bus_mlp's random features
-    pass on at initialisation (with 32, a linear readout of its output loses 40 % more). The short-budget
-    flags (``config.SHORT_BUDGET``) are on; the paper preset keeps them off."""
+    pass on at initialisation (a linear readout of the plan from its output: 1.01 m val L2, 1.53 m at 32
+    channels). The short-budget flags (``config.SHORT_BUDGET``) are on; the paper preset keeps them off."""
     return ModelConfig(backbone=BackboneConfig(depth=18, out_channels=128, frozen_stages=4), image_size=(128, 64), dim=128,
                        heads=4, ffn=256, bev_h=16, bev_w=16, encoder_layers=1, tsa_points=2, sca_points=4, pillar_heights=2,
                        num_tokens=8, latent_layers=1, world_model_layers=1, dropout=0.0,
