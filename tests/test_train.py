@@ -193,7 +193,8 @@ def test_ablation_runner_writes_one_table(train_infos, infos, tmp_path):
 
 
 def test_override_types_are_coerced():
-    cfg = load("tiny", None, ["optim.lr=1e-3", "max_steps=5", "model.cfc=false", "data.image_size=[320, 180]"])
+    cfg = load("tiny", None, ["optim.lr=1e-3", "max_steps=5", "model.cfc=false", "data.image_size=[320, 180]",
+                              "model.image_size=[320, 180]"])
     assert cfg.optim.lr == 1e-3 and isinstance(cfg.optim.lr, float) and cfg.data.image_size == (320, 180)
     with pytest.raises(KeyError, match="expects a bool"):
         load("tiny", None, ["model.cfc=maybe"])
