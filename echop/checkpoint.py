@@ -42,43 +42,36 @@ def save_checkpoint(path: Path, state: dict) -> None:
     os.replace(tmp, path)
 
 
+# Plain numeric numpy arrays (an earlier echop stored numpy's RNG state as numpy's own tuple); an object
+# array's elements would still go through the restricted unpickler.
+NUMPY_DATA = [np.core.multiarray._reconstruct, np.ndarray, np.dtype, type(np.dtype(np.uint32))]
+
+
 def load_checkpoint(path: str | Path) -> dict:
-    """A training checkpoint's state, read with ``weights_only=True`` (tensors and plain data only)."""
+    """A training checkpoint's state, read with ``weights_only=True`` (tensors, plain data and numeric numpy
+    arrays only); a checkpoint of an earlier echop is brought to today's layout as it loads."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        with torch.serialization.safe_globals(NUMPY_DATA):
+            state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
         if "weights_only" in str(e) or "Unsupported global" in str(e):
             raise CheckpointError(
                 f"checkpoint {path} holds Python objects besides tensors and plain data, so it was not loaded (a "
-                f"pickled object can run code). A checkpoint written by an earlier echop holds numpy RNG state: only "
-                f"if you trust its source, convert it with `echop upgrade-checkpoint --trust {path}`") from None
+                f"pickled object can run code); use a checkpoint written by `echop train` or weights written by "
+                f"`echop export-weights`") from None
         raise CheckpointError(f"checkpoint {path} is truncated or corrupt ({type(e).__name__}: {e}); "
                               f"resume from an earlier one in the same folder") from None
     if not isinstance(state, dict) or "model" not in state or "config" not in state:
         raise CheckpointError(f"{path} is not an echop checkpoint (no 'model'/'config' entries)")
-    return state
-
-
-def upgrade_checkpoint(path: str | Path) -> Path:
-    """Rewrite a checkpoint of an earlier echop (numpy RNG state) in today's format, in place. It unpickles the
-    file without restriction: only for files whose source the user trusts (the CLI asks for ``--trust``)."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint {path} does not exist")
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    if not isinstance(state, dict) or "model" not in state or "config" not in state:
-        raise CheckpointError(f"{path} is not an echop checkpoint (no 'model'/'config' entries)")
-    rng = state.get("rng", {})
-    if isinstance(rng.get("numpy"), tuple):
+    rng = state.get("rng")
+    if isinstance(rng, dict) and isinstance(rng.get("numpy"), tuple):  # an earlier echop's layout
         _, key, pos, has_gauss, gauss = rng["numpy"]
         rng["numpy"] = {"key": torch.from_numpy(np.asarray(key, np.int64)), "pos": int(pos), "has_gauss": int(has_gauss),
                         "gauss": float(gauss)}
-    save_checkpoint(path, state)
-    load_checkpoint(path)  # now loads safely
-    return path
+    return state
 
 
 def rng_state() -> dict:

@@ -106,16 +106,6 @@ def _export_weights(args: argparse.Namespace) -> int:
     return 0
 
 
-def _upgrade_checkpoint(args: argparse.Namespace) -> int:
-    from .checkpoint import upgrade_checkpoint
-
-    if not args.trust:
-        raise InputError("upgrade-checkpoint unpickles the file without restriction, which can run code: pass --trust "
-                         "only for a checkpoint from a source you trust")
-    print(upgrade_checkpoint(args.checkpoint))
-    return 0
-
-
 def _ablate(args: argparse.Namespace) -> int:
     from .ablate import ablate
 
@@ -241,12 +231,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="path ending in .safetensors")
     p.add_argument("--weights", choices=("ema", "raw"), default="ema")
     p.set_defaults(func=_export_weights)
-
-    p = sub.add_parser("upgrade-checkpoint", help="rewrite a checkpoint of an earlier echop (numpy RNG state) so that it "
-                       "loads with weights_only=True; unpickles it, so only with --trust")
-    p.add_argument("checkpoint")
-    p.add_argument("--trust", action="store_true", help="I trust this file's source")
-    p.set_defaults(func=_upgrade_checkpoint)
 
     p = sub.add_parser("ablate", help="train + evaluate the ablation list and write one comparison table")
     p.add_argument("--preset", default="tiny")

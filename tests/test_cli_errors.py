@@ -42,7 +42,6 @@ def _cases(train_infos: str, val_infos: str, out: str) -> dict[str, list[str]]:
         "ablate: bad config": ["ablate", "--out", out, f"train_infos={train_infos}", "model.dim=33"],
         "report: no results": ["report", "--run", out],
         "export-weights: not .safetensors": ["export-weights", "--checkpoint", f"{out}.pt", "--out", f"{out}/w.bin"],
-        "upgrade-checkpoint: without --trust": ["upgrade-checkpoint", f"{out}.pt"],
     }
     return cases
 

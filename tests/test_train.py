@@ -142,7 +142,7 @@ class _RunsACommand:
         return (shutil.copyfile, (__file__, self.marker))
 
 
-def test_a_checkpoint_that_would_run_code_is_refused_and_an_old_one_upgrades(train_infos, infos, tmp_path, capsys):
+def test_a_checkpoint_that_would_run_code_is_refused_and_an_old_one_still_resumes(train_infos, infos, tmp_path, capsys):
     run = train(_cfg(train_infos, tmp_path / "r", "max_steps=1"), log=lambda *_: None)
     state = torch.load(run["last_checkpoint"], weights_only=True)
     marker, evil = tmp_path / "it_ran", tmp_path / "evil.pt"
@@ -151,16 +151,15 @@ def test_a_checkpoint_that_would_run_code_is_refused_and_an_old_one_upgrades(tra
     err = capsys.readouterr().err
     assert "evil.pt" in err and "was not loaded" in err and "Traceback" not in err
     assert not marker.exists() and not (tmp_path / "e").exists()
-    # A checkpoint of an earlier echop (numpy's RNG state as numpy's own tuple) is refused with the way out;
-    # upgraded (only with --trust), it loads safely and resumes.
+    # A checkpoint of an earlier echop holds numpy's RNG state as numpy's own tuple (a numeric array): it
+    # loads safely and resumes exactly as today's layout does.
+    n = state["rng"]["numpy"]
     old = tmp_path / "old.pt"
-    torch.save({**state, "rng": {**state["rng"], "numpy": np.random.get_state()}}, old)
-    with pytest.raises(CheckpointError, match="upgrade-checkpoint --trust"):
-        load_checkpoint(old)
-    assert cli.main(["upgrade-checkpoint", str(old)]) == 2 and "--trust" in capsys.readouterr().err
-    assert cli.main(["upgrade-checkpoint", "--trust", str(old)]) == 0
-    assert load_checkpoint(old)["step"] == 1
-    assert train(_cfg(train_infos, tmp_path / "r", "max_steps=2"), resume=str(old), log=lambda *_: None)["steps"] == 2
+    torch.save({**state, "rng": {**state["rng"], "numpy": ("MT19937", n["key"].numpy().astype(np.uint32), n["pos"],
+                                                             n["has_gauss"], n["gauss"])}}, old)
+    a = train(_cfg(train_infos, tmp_path / "a", "max_steps=3"), resume=str(old), log=lambda *_: None)
+    b = train(_cfg(train_infos, tmp_path / "b", "max_steps=3"), resume=run["last_checkpoint"], log=lambda *_: None)
+    assert [h["total"] for h in a["losses"]] == [h["total"] for h in b["losses"]] and len(a["losses"]) == 2
 
 
 def test_bev_spread_is_zero_for_a_collapsed_bev_and_one_for_opposite_bevs():
