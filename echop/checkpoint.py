@@ -22,7 +22,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from . import __version__
 from .config import TrainConfig, from_dict
 from .errors import EchopError, InputError
 from .model.echop import EchoP
