@@ -67,18 +67,20 @@ def load_checkpoint(path: str | Path) -> dict:
         raise CheckpointError(f"{path} is not an echop checkpoint (no 'model'/'config' entries)")
     rng = state.get("rng")
     if isinstance(rng, dict) and isinstance(rng.get("numpy"), tuple):  # an earlier echop's layout
-        _, key, pos, has_gauss, gauss = rng["numpy"]
-        rng["numpy"] = {"key": torch.from_numpy(np.asarray(key, np.int64)), "pos": int(pos), "has_gauss": int(has_gauss),
-                        "gauss": float(gauss)}
+        rng["numpy"] = _numpy_state(rng["numpy"])
     return state
+
+
+def _numpy_state(state: tuple) -> dict:
+    """numpy's legacy RNG state tuple (MT19937, key, pos, has_gauss, gauss) as tensors and plain data."""
+    _, key, pos, has_gauss, gauss = state
+    return {"key": torch.from_numpy(np.asarray(key, np.int64)), "pos": int(pos), "has_gauss": int(has_gauss),
+            "gauss": float(gauss)}
 
 
 def rng_state() -> dict:
     """Python, numpy, torch (and CUDA) RNG states as tensors and plain data."""
-    _, key, pos, has_gauss, gauss = np.random.get_state()
-    return {"python": random.getstate(), "torch": torch.get_rng_state(),
-            "numpy": {"key": torch.from_numpy(key.astype(np.int64)), "pos": int(pos), "has_gauss": int(has_gauss),
-                      "gauss": float(gauss)},
+    return {"python": random.getstate(), "torch": torch.get_rng_state(), "numpy": _numpy_state(np.random.get_state()),
             "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
 
 
