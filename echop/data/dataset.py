@@ -29,6 +29,7 @@ history never crosses a scene start and never contains a future image (SSR's cod
 
 from __future__ import annotations
 
+import io
 from dataclasses import dataclass
 from typing import TypedDict
 
@@ -191,8 +192,8 @@ class PlanningDataset(Dataset):
         for n, cam in enumerate(CAMERAS):
             c = info["cams"][cam]
             path = c["data_path"]
-            try:
-                with Image.open(path) as im:
+            try:  # a file, or (closed loop) the encoded image itself
+                with Image.open(io.BytesIO(c["jpeg"]) if "jpeg" in c else path) as im:
                     w0, h0 = im.size
                     im.draft("RGB", (W, H))  # JPEG: decode at the smallest DCT scale >= the target size
                     im = im.convert("RGB").resize((W, H), Image.BILINEAR)

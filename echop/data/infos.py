@@ -132,6 +132,12 @@ def can_bus_vector(can, scene_name: str, timestamp: int) -> np.ndarray:
             nxt = m
             break
         chosen = nxt = m
+    return can_bus_from_messages(chosen, nxt)
+
+
+def can_bus_from_messages(chosen: dict, nxt: dict) -> np.ndarray:
+    """The 18 can_bus values from the chosen ``pose`` message and the one after it (the same one in closed loop)."""
+    vec = np.zeros(18, np.float32)
     vec[:3] = chosen["pos"]
     vec[3:7] = chosen["orientation"]
     vec[7:10] = nxt["accel"]
@@ -152,23 +158,30 @@ def ego_lcf_feat(nusc, can, sample: dict, scene_name: str, location: str, his: n
     """``gt_ego_lcf_feat`` [9] = (vx, vy, ax, ay, w, length, width, v0, kappa), VAD's definition (spec 3.4)."""
     _, pose = _lidar_pose(nusc, sample)
     prev = _walk(nusc, sample, "prev", 1)[0] or _walk(nusc, sample, "next", 1)[0]
-    yaw = Quaternion(pose["rotation"]).yaw_pitch_roll[0]
-    v, w = 0.0, 0.0
-    if prev is not None:
-        _, p_pose = _lidar_pose(nusc, prev)
-        v = float(np.linalg.norm(np.array(pose["translation"][:2]) - p_pose["translation"][:2]) / 0.5)
-        w = float((yaw - Quaternion(p_pose["rotation"]).yaw_pitch_roll[0]) / 0.5)
-    vx, vy = v * np.cos(yaw + np.pi / 2), v * np.sin(yaw + np.pi / 2)  # quirk: global yaw (spec 3.4)
-    v0, kappa = float(np.linalg.norm(his[-1] + fut[0])), 0.0
+    prev_pose = None if prev is None else _lidar_pose(nusc, prev)[1]
+    v0, steer = float(np.linalg.norm(his[-1] + fut[0])), None
     if can is not None:
         try:
             poses = can.get_messages(scene_name, "pose")
             steers = can.get_messages(scene_name, "steeranglefeedback")
             v0 = float(_nearest(poses, sample["timestamp"], "vel")[0])
             steer = float(_nearest(steers, sample["timestamp"], "value"))
-            kappa = 2 * (-steer if location in SINGAPORE else steer) / 2.588
         except Exception:
             pass
+    return lcf_vector(pose, prev_pose, can_vec, v0, steer, location)
+
+
+def lcf_vector(pose: dict, prev_pose: dict | None, can_vec: np.ndarray, v0: float, steer: float | None,
+               location: str) -> np.ndarray:
+    """``ego_lcf_feat`` from the ego pose now and 0.5 s earlier (or later: VAD's fallback at a scene start),
+    the can_bus, the CAN speed and the steering-wheel feedback (None: no CAN, curvature 0)."""
+    yaw = Quaternion(pose["rotation"]).yaw_pitch_roll[0]
+    v, w = 0.0, 0.0
+    if prev_pose is not None:
+        v = float(np.linalg.norm(np.array(pose["translation"][:2]) - prev_pose["translation"][:2]) / 0.5)
+        w = float((yaw - Quaternion(prev_pose["rotation"]).yaw_pitch_roll[0]) / 0.5)
+    vx, vy = v * np.cos(yaw + np.pi / 2), v * np.sin(yaw + np.pi / 2)  # quirk: global yaw (spec 3.4)
+    kappa = 0.0 if steer is None else 2 * (-steer if location in SINGAPORE else steer) / 2.588
     return np.array([vx, vy, can_vec[7], can_vec[8], w, EGO_LENGTH, EGO_WIDTH, v0, kappa], np.float32)
 
 

@@ -100,6 +100,28 @@ def _lerp_angle(a: float, b: float, u: float) -> float:
     return float(a + d * u)
 
 
+def remove_wrecks(road, wreck_since: dict[int, float], t: float) -> None:
+    """Remove NPCs that have been crashed (frozen) for more than WRECK_TIME."""
+    for v in list(road.vehicles[1:]):
+        if v.crashed:
+            since = wreck_since.setdefault(id(v), t)
+            if t - since > WRECK_TIME:
+                road.vehicles.remove(v)
+
+
+def observe_yaw_rates(road, dt: float) -> None:
+    """Each vehicle's observed turn rate, for the expert's constant-turn-rate prediction."""
+    for v in road.vehicles:
+        v.yaw_rate = (v.heading - getattr(v, "_last_heading", v.heading)) / dt
+        v._last_heading = v.heading
+
+
+def clamp_speeds(road) -> None:
+    """highway-env's kinematics let IDM braking drive speeds negative (reversing): clamp at 0."""
+    for v in road.vehicles:
+        v.speed = max(v.speed, 0.0)
+
+
 def simulate(world: World, seed: int, duration: float) -> SceneLog:
     """Run ``duration`` seconds of ``world`` with the expert; stops early if the ego crashes."""
     geometry = RoadGeometry(world.road.network, world.ped_crossings, world.junction_edges)
@@ -119,12 +141,7 @@ def simulate(world: World, seed: int, duration: float) -> SceneLog:
         t = step * dt
         if step % SIM_HZ == 0 and world.maintain is not None:
             world.maintain(t)
-        # Remove NPC wrecks after WRECK_TIME.
-        for v in list(road.vehicles[1:]):
-            if v.crashed:
-                since = wreck_since.setdefault(id(v), t)
-                if t - since > WRECK_TIME:
-                    road.vehicles.remove(v)
+        remove_wrecks(road, wreck_since, t)
         # Log the state at time t.
         for v in road.vehicles:
             if v is ego:
@@ -136,9 +153,7 @@ def simulate(world: World, seed: int, duration: float) -> SceneLog:
                     tid = ids[id(v)] = len(ids) + 1000000
                 tr = agents[tid] = AgentTrack(tid, v.category, (v.LENGTH, v.WIDTH, v.height), v.paint, step)
             tr.pos.append(v.position.copy()), tr.heading.append(float(v.heading)), tr.speed.append(float(v.speed))
-        for v in road.vehicles:  # observed turn rate, for the expert's constant-turn-rate prediction
-            v.yaw_rate = (v.heading - getattr(v, "_last_heading", v.heading)) / dt
-            v._last_heading = v.heading
+        observe_yaw_rates(road, dt)
         road.act()
         action = expert.act(t)
         ego.act(action)
@@ -148,8 +163,7 @@ def simulate(world: World, seed: int, duration: float) -> SceneLog:
         if step == n_steps - 1:
             break
         road.step(dt)
-        for v in road.vehicles:  # highway-env's kinematics let IDM braking drive speeds negative (reversing)
-            v.speed = max(v.speed, 0.0)
+        clamp_speeds(road)
         _, r, _ = expert.path.project(ego.position)
         if abs(r) < 3.0 or expert.lc_start is not None:
             progress += float(np.linalg.norm(ego.position - last_pos))

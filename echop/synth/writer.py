@@ -222,6 +222,19 @@ def write_scene(job: SceneJob, log: SceneLog) -> SceneRecords:
     return SceneRecords(tables, stats)
 
 
+def pose_message(xy: np.ndarray, yaw: float, accel: float, speed: float, yaw_rate: float, utime: int) -> dict:
+    """One CAN-bus ``pose`` message: rear-axle global position, yaw, longitudinal and centripetal acceleration,
+    yaw rate (global, counter-clockwise) and forward speed (ego frame)."""
+    return {"accel": [float(accel), float(speed * yaw_rate), 9.81], "orientation": _q(yaw),
+            "pos": [float(xy[0]), float(xy[1]), 0.0], "rotation_rate": [0.0, 0.0, float(yaw_rate)], "utime": int(utime),
+            "vel": [float(speed), 0.0, 0.0]}
+
+
+def steer_feedback(front_wheel_angle: float) -> float:
+    """``steeranglefeedback`` value: the steering-wheel angle of a front-wheel angle (world frame, > 0 right)."""
+    return float(front_wheel_angle * STEER_RATIO)
+
+
 def _write_can_bus(root: Path, scene_name: str, log: SceneLog, ego_pose, us, key_times: list[float], tile: Tile) -> None:
     """``pose`` (50 Hz), ``steeranglefeedback`` (100 Hz), ``route`` and ``meta`` for one scene."""
     t_start, t_end = key_times[0] - 1.0, min(key_times[-1] + 1.0, (log.num_steps - 1) * log.dt)
@@ -231,10 +244,8 @@ def _write_can_bus(root: Path, scene_name: str, log: SceneLog, ego_pose, us, key
         i = min(int(t / log.dt), log.num_steps - 2)
         _, _, v = log.ego_at(t)
         yaw_rate = -(log.ego_heading[i + 1] - log.ego_heading[i]) / log.dt  # global (counter-clockwise)
-        pose.append({"accel": [float(log.ego_accel[i]), float(v * yaw_rate), 9.81], "orientation": _q(yaw),
-                     "pos": [float(xy[0]), float(xy[1]), 0.0], "rotation_rate": [0.0, 0.0, float(yaw_rate)],
-                     "utime": us(t), "vel": [float(v), 0.0, 0.0]})
-    steer = [{"utime": us(t), "value": float(log.ego_steer[min(int(round(t / log.dt)), log.num_steps - 1)] * STEER_RATIO)}
+        pose.append(pose_message(xy, yaw, float(log.ego_accel[i]), float(v), float(yaw_rate), us(t)))
+    steer = [{"utime": us(t), "value": steer_feedback(log.ego_steer[min(int(round(t / log.dt)), log.num_steps - 1)])}
              for t in np.arange(t_start, t_end + 1e-9, 0.01)]
     route = tile.to_global(log.ego_pos[:: max(1, int(round(5.0 / max(log.ego_speed.mean() * log.dt, 0.1))))]).round(3).tolist()
     meta = {"pose": {"message_count": len(pose), "message_freq": 50.0},
