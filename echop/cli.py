@@ -43,6 +43,14 @@ def _synth(args: argparse.Namespace) -> int:
 def _prepare(args: argparse.Namespace) -> int:
     from .data.prepare import prepare
 
+    splits = tuple(s for s in args.splits.split(",") if s)
+    if args.format == "bench2drive":
+        from .data.bench2drive import prepare_bench2drive
+
+        prepare_bench2drive(args.dataroot, args.out, splits, command_rule=args.b2d_command)
+        return 0
+    if not args.version:
+        raise InputError("--version is required for nuScenes data (v1.0-trainval, v1.0-mini, v1.0-synth, ...)")
     prepare(args.dataroot, args.version, args.out, tuple(s for s in args.splits.split(",") if s), args.can_bus,
             not args.no_map)
     return 0
@@ -173,6 +181,24 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _drive(args: argparse.Namespace) -> int:
+    from .closed_loop.drive import DriveConfig, drive
+
+    checkpoints = {}
+    for item in args.checkpoint or []:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise InputError(f"--checkpoint expects NAME=PATH, e.g. EchoP=runs/demo/echop/checkpoints/best.pt (got {item!r})")
+        checkpoints[name] = path
+    refs = tuple(r.strip() for r in args.references.split(",") if r.strip())
+    cfg = DriveConfig(routes=args.routes, out=args.out, checkpoints=checkpoints, references=refs,
+                      plan_every=args.plan_every, command=args.command, render_size=args.render_size,
+                      gif=tuple(g for g in args.gif.split(",") if g), weights=args.weights, max_routes=args.max_routes,
+                      workers=args.workers)
+    drive(cfg)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="echop", description="Echo Planning for Autonomous Driving")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -192,7 +218,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("prepare", help="build the VAD-style planning infos of a nuScenes dataroot")
     p.add_argument("--dataroot", required=True)
-    p.add_argument("--version", required=True, help="v1.0-trainval, v1.0-mini, v1.0-synth, ...")
+    p.add_argument("--format", choices=("nuscenes", "bench2drive"), default="nuscenes",
+                   help="nuscenes (through nuscenes-devkit) or bench2drive (its anno/*.json.gz clips)")
+    p.add_argument("--version", help="nuScenes table folder: v1.0-trainval, v1.0-mini, v1.0-synth, ...")
+    p.add_argument("--b2d-command", choices=("roadoption", "vad"), default="roadoption",
+                   help="Bench2Drive command labels: command_near by the agent's mapping (a), or VAD's final-waypoint rule")
     p.add_argument("--out", required=True, help="pickle path; '{split}' in it is replaced, else _<split> is added")
     p.add_argument("--splits", default="train,val")
     p.add_argument("--can-bus", default=None, help="folder holding can_bus/ (default: dataroot or its parent)")
@@ -276,6 +306,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", default=",".join(map(str, st.seeds)), help="training seeds, e.g. 0,1,2")
     p.add_argument("--epochs", type=int, default=st.epochs, help="training epochs of each run")
     p.set_defaults(func=_study)
+
+    p = sub.add_parser("drive", help="closed loop on the synthetic world's simulator: Bench2Drive's PID, route planner "
+                                     "and metrics (DS, SR, efficiency, comfort, abilities)")
+    p.add_argument("--routes", default="v1", help="route set: v1 (48 routes), dev (8), demo (4), or a .json file")
+    p.add_argument("--checkpoint", action="append", help="NAME=PATH of a checkpoint (or .safetensors) to drive; repeatable")
+    p.add_argument("--references", default="expert,constant velocity",
+                   help="comma-separated reference policies: expert, constant velocity ('' for none)")
+    p.add_argument("--out", default="runs/drive", help="results folder; a killed run continues there route by route")
+    p.add_argument("--plan-every", type=int, default=5, help="ticks (10 Hz) between model calls: 5 = 2 Hz, 1 = every tick")
+    p.add_argument("--command", default="horizon", help="navigation command mapping: horizon, target or roadoption")
+    p.add_argument("--render-size", type=_image_size, default=(640, 360), help="camera WIDTHxHEIGHT (as the training data)")
+    p.add_argument("--gif", default="", help="comma-separated route ids to record as GIFs")
+    p.add_argument("--weights", choices=("ema", "raw"), default="ema")
+    p.add_argument("--max-routes", type=int, default=0, help="only the first N routes of the set (0: all)")
+    p.add_argument("--workers", type=int, default=2, help="processes driving routes in parallel")
+    p.set_defaults(func=_drive)
 
     p = sub.add_parser("report", help="rewrite report.md from a demo's results.json (and the README's results block)")
     p.add_argument("--run", default="runs/demo")

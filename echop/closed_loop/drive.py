@@ -1,0 +1,269 @@
+"""``echop drive``: the closed-loop benchmark on the synthetic world.
+
+For every planner (the privileged expert, constant velocity + PID, and each checkpoint given) and every route
+of the route set, drive the route (``sim.Episode`` + ``agents``), score it with Bench2Drive's definitions
+(``metrics``) and append the record to ``<out>/<planner>/records.jsonl`` as soon as the route ends, with its
+``metric_info.json``. A killed run continues route by route: finished records are kept and skipped, as long
+as the settings (route set digest, checkpoint, planning rate, command mapping, image size) are the same.
+Outputs: ``<out>/results.json`` (every planner's aggregate, per family and per ability) and
+``<out>/results.md`` (the paper's closed-loop table layout), plus GIFs of the chosen routes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..labels import COMMANDS
+from .agents import KEYFRAME_TICKS, ConstantVelocityPolicy, ExpertPolicy, ModelPolicy, WaypointPolicy
+from .metrics import ABILITIES, aggregate
+from .route import COMMAND_MAPPINGS
+from .routes import digest, load_route_set
+from .sim import Episode, RouteBuildError
+from .video import frame, save_gif
+
+
+@dataclass
+class DriveConfig:
+    routes: str = "v1"
+    out: str = "runs/drive"
+    checkpoints: dict[str, str] = field(default_factory=dict)  # planner name -> checkpoint or .safetensors
+    references: tuple[str, ...] = ("expert", "constant velocity")
+    plan_every: int = KEYFRAME_TICKS  # ticks between plans (5 = 2 Hz); 1 = every tick
+    command: str = "horizon"
+    render_size: tuple[int, int] = (640, 360)
+    gif: tuple[str, ...] = ()  # route ids to record
+    weights: str = "ema"
+    max_routes: int = 0  # 0: all
+    workers: int = 2  # processes driving routes in parallel (one torch thread each)
+    restart_stale: bool = False  # results of other settings in --out: drive again (True) or refuse (False)
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_")
+
+
+def _sha(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:16]
+
+
+REFERENCES = ("expert", "constant velocity")
+
+
+def planner_specs(cfg: DriveConfig) -> list[dict]:
+    """What identifies each planner's results: the references, then every checkpoint (with its hash). The
+    checkpoints are loaded here once, so that a bad one fails before anything is driven."""
+    from ..checkpoint import load_model
+
+    specs = []
+    for ref in cfg.references:
+        if ref not in REFERENCES:
+            raise InputError(f"unknown reference policy {ref!r}; choose from {', '.join(REFERENCES)}")
+        specs.append({"planner": ref})
+    for name, path in cfg.checkpoints.items():
+        if name in REFERENCES:
+            raise InputError(f"--checkpoint {name}=...: {name!r} is a reference policy's name; choose another")
+        if not Path(path).is_file():
+            raise InputError(f"checkpoint {path} (planner {name!r}) does not exist")
+        load_model(path, cfg.weights)
+        specs.append({"planner": name, "checkpoint": str(path), "checkpoint_sha256": _sha(path), "weights": cfg.weights})
+    return specs
+
+
+def make_policy(spec: dict, cfg: DriveConfig):
+    if spec["planner"] == "expert":
+        return ExpertPolicy()
+    if spec["planner"] == "constant velocity":
+        return ConstantVelocityPolicy(cfg.plan_every, cfg.command)
+    from ..checkpoint import load_model
+
+    model, mcfg = load_model(spec["checkpoint"], spec["weights"])
+    return ModelPolicy(model, mcfg, spec["planner"], cfg.plan_every, cfg.command)
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(spec: dict, cfg: DriveConfig) -> None:
+    import cv2
+    import torch
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    _WORKER["policy"], _WORKER["cfg"] = make_policy(spec, cfg), cfg
+
+
+def _work(route) -> tuple:
+    return run_route(_WORKER["policy"], route, _WORKER["cfg"], video=route.route_id in _WORKER["cfg"].gif)
+
+
+def _results(spec: dict, cfg: DriveConfig, todo: list):
+    """(route, run_route's result) as routes finish: in this process, or over ``cfg.workers`` processes
+    (each route's result does not depend on which process drove it)."""
+    if cfg.workers <= 1 or len(todo) <= 1:
+        policy = make_policy(spec, cfg)
+        for route in todo:
+            yield route, run_route(policy, route, cfg, video=route.route_id in cfg.gif)
+        return
+    import multiprocessing as mp
+
+    by_id = {r.route_id: r for r in todo}
+    with mp.get_context("spawn").Pool(min(cfg.workers, len(todo)), _init_worker, (spec, cfg)) as pool:
+        for res in pool.imap_unordered(_work, todo):
+            yield by_id[res[0]["route_id"]], res
+
+
+def validate(cfg: DriveConfig):
+    if cfg.command not in COMMAND_MAPPINGS:
+        raise InputError(f"--command must be one of {', '.join(COMMAND_MAPPINGS)} (got {cfg.command!r})")
+    if cfg.plan_every < 1:
+        raise InputError(f"--plan-every must be at least 1 tick (got {cfg.plan_every})")
+    if min(cfg.render_size) < 16:
+        raise InputError(f"--render-size must be at least 16x16 (got {cfg.render_size})")
+    name, full = load_route_set(cfg.routes)
+    if cfg.max_routes < 0:
+        raise InputError(f"--max-routes counts routes (0: all); got {cfg.max_routes}")
+    routes = full[: cfg.max_routes] if cfg.max_routes else full
+    unknown = set(cfg.gif) - {r.route_id for r in routes}
+    if unknown:
+        raise InputError(f"--gif names route(s) not in the set: {', '.join(sorted(unknown))}")
+    return name, digest(full), routes
+
+
+def run_route(policy, route, cfg: DriveConfig, video: bool = False) -> tuple[dict, list[np.ndarray], dict]:
+    """Drive one route; a failure while driving is recorded as this route's failure."""
+    t0 = time.time()
+    try:
+        ep = Episode(route, cfg.render_size)
+    except RouteBuildError as e:
+        raise InputError(str(e)) from None
+    policy.reset(ep)
+    frames, error = [], None
+    try:
+        while not ep.done:
+            action = policy.act(ep)
+            ep.step(action)
+            if video and ep.tick % KEYFRAME_TICKS == 0:
+                plan = getattr(policy, "last_plan_lidar", None)
+                cmd = COMMANDS[policy.command(ep)] if isinstance(policy, WaypointPolicy) else None
+                frames.append(frame(ep, plan, f"{policy.name} | {route.route_id}", cmd))
+    except Exception as e:  # noqa: BLE001 - recorded as the route's failure; the run goes on
+        error = f"{type(e).__name__}: {e}"
+        ep.status = "Failed - Simulation crashed"
+    rec = ep.record()
+    if error:
+        rec["error"] = error
+    rec["wall_s"] = time.time() - t0
+    return rec, frames, {str(k): v for k, v in ep.metric_info.items()}
+
+
+def _read_records(path: Path) -> dict[str, dict]:
+    out = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            if line.strip():
+                try:
+                    r = json.loads(line)
+                except ValueError:
+                    continue  # a line cut by a kill: that route is driven again
+                out[r["route_id"]] = r
+    return out
+
+
+def drive(cfg: DriveConfig, log=print) -> dict:
+    from tqdm import tqdm
+
+    set_name, set_digest, routes = validate(cfg)
+    specs = planner_specs(cfg)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    settings = {"route_set": set_name, "route_set_digest": set_digest, "plan_every": cfg.plan_every,
+                "command": cfg.command, "render_size": list(cfg.render_size)}
+    results = {"settings": {**settings, "routes": len(routes)}, "planners": {}}
+    for ident in specs:
+        name = ident["planner"]
+        pdir = out / _slug(name)
+        (pdir / "metric_info").mkdir(parents=True, exist_ok=True)
+        meta = {**settings, **{k: v for k, v in ident.items() if k != "checkpoint"}}
+        meta_path = pdir / "meta.json"
+        if meta_path.exists() and json.loads(meta_path.read_text()) != meta:
+            if not cfg.restart_stale:
+                raise InputError(f"{pdir} holds results of other settings ({meta_path}); use another --out or delete it")
+            log(f"[drive] {name}: {pdir} holds results of other settings (another checkpoint?): driving again")
+            shutil.rmtree(pdir)
+            (pdir / "metric_info").mkdir(parents=True)
+        meta_path.write_text(json.dumps(meta, indent=1))
+        rec_path = pdir / "records.jsonl"
+        done = _read_records(rec_path)
+        todo = [r for r in routes if r.route_id not in done]
+        if done and todo:
+            log(f"[drive] {name}: {len(done)} routes already driven, {len(todo)} to go")
+        bar = tqdm(total=len(todo), desc=f"drive {name}", unit="route", dynamic_ncols=True)
+        for route, (rec, frames, metric_info) in _results(ident, cfg, todo):
+            bar.update(1)
+            (pdir / "metric_info" / f"{route.route_id}.json").write_text(json.dumps(metric_info))
+            with open(rec_path, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+            done[route.route_id] = rec
+            if frames:
+                save_gif(frames, pdir / f"{route.route_id}.gif")
+            bar.set_postfix_str(f"{route.route_id} DS={rec['scores']['score_composed']:.0f} {rec['status']}")
+        bar.close()
+        records = [done[r.route_id] for r in routes]
+        results["planners"][name] = {"ident": meta, **aggregate(records)}
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    table = markdown(results)
+    (out / "results.md").write_text(table)
+    log(table)
+    return results
+
+
+def _f(v, digits=2):
+    return "–" if v is None else f"{v:.{digits}f}"
+
+
+def markdown(results: dict) -> str:
+    """The paper's closed-loop table (DS, SR, Efficiency, Comfort), the multi-ability table and per family."""
+    s = results["settings"]
+    lines = [f"Closed loop on the synthetic world: route set `{s['route_set']}` ({s['routes']} routes, digest "
+             f"{s['route_set_digest']}), planning every {s['plan_every']} ticks at 10 Hz, command `{s['command']}`.", "",
+             "| Method | DS ↑ | SR (%) ↑ | Efficiency ↑ | Comfort ↑ | Comfort, rad/s ↑ | RC (%) | IP | collisions/km |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, m in results["planners"].items():
+        per_km = m["infractions_per_km"]
+        col = None if per_km.get("collisions_vehicle") is None else per_km["collisions_vehicle"] + per_km["collisions_layout"]
+        lines.append(f"| {name} | {_f(m['driving_score'])} | {_f(m['success_rate'])} | {_f(m['efficiency'])} | "
+                     f"{_f(m['comfort'])} | {_f(m['comfort_physical'])} | {_f(m['route_completion'], 1)} | "
+                     f"{_f(m['infraction_penalty'], 3)} | {_f(col)} |")
+    lines += ["", "Success rate (%) per ability (routes):", "", "| Method | " + " | ".join(a.replace("_", " ") for a in ABILITIES)
+              + " | Mean |", "|---|" + "---|" * (len(ABILITIES) + 1)]
+    for name, m in results["planners"].items():
+        ab = m.get("abilities", {})
+        cells = [f"{ab[a]['success_rate']:.1f} ({ab[a]['routes']})" if a in ab else "n/a" for a in ABILITIES]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {_f(m.get('abilities_mean'), 1)} |")
+    families = sorted({f for m in results["planners"].values() for f in m.get("per_family", {})})
+    if families:
+        lines += ["", "Driving score / success rate per family:", "", "| Method | " + " | ".join(families) + " |",
+                  "|---|" + "---|" * len(families)]
+        for name, m in results["planners"].items():
+            pf = m.get("per_family", {})
+            lines.append(f"| {name} | " + " | ".join(f"{_f(pf[f]['driving_score'], 1)} / {_f(pf[f]['success_rate'], 0)}"
+                                                    if f in pf else "–" for f in families) + " |")
+    lines += ["", "Traffic_Signs has no routes: the synthetic world has no lights or signs. Numbers are not comparable "
+              "with Bench2Drive's (flat-shaded renders, highway-env traffic)."]
+    return "\n".join(lines) + "\n"
+

@@ -1,0 +1,126 @@
+"""The versioned route sets of ``echop drive``.
+
+A route is a scenario of the synthetic world (``echop.synth.scenarios``: family, seed, traffic) plus what
+makes it a closed-loop test: a length along the expert's route, a time limit, an optional scripted event
+and the Bench2Drive abilities it exercises. Seeds start at ``SEED_BASE``, above every seed ``echop synth``
+can use (scene seeds are below 2^30 x 1000 + 8), so no route is a training scene.
+
+* ``v1``: 48 routes, 12 per family; half of the highway routes have a lead vehicle that brakes hard.
+* ``dev``: the first 2 routes of each family of ``v1`` (8 routes).
+* ``demo``: the first route of each family of ``v1`` (4 routes).
+
+A JSON file with a list of route objects (the fields of ``Route``) is a route set too.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+from ..errors import InputError
+from ..synth.scenarios import FAMILIES
+
+VERSION = "v1"
+SEED_BASE = 10**13  # > any echop synth scene seed (< 2^30 * 1000 + MAX_ATTEMPTS)
+PER_FAMILY = 12
+MAX_LENGTH = {"intersection": 130.0, "roundabout": 160.0, "highway": 160.0, "merge": 160.0}  # [m]
+# Traffic (echop synth's density multiplier) of the even / odd routes. highway-env's roundabout NPCs do not
+# yield at the entries, so above ~1.2 its ring jams for good within a minute.
+TRAFFIC = {"intersection": (1.5, 2.5), "roundabout": (0.8, 1.2), "highway": (1.5, 2.5), "merge": (1.5, 2.5)}
+EVENTS = ("none", "lead_hard_brake")
+ABILITY_OF_FAMILY = {"intersection": ["Merging"], "roundabout": ["Merging"], "highway": ["Overtaking"], "merge": ["Merging"]}
+
+
+class RouteSetError(InputError):
+    """An unknown route set or a malformed route; the message names it."""
+
+
+@dataclass(frozen=True)
+class Route:
+    route_id: str
+    family: str
+    seed: int
+    traffic: float = 2.0
+    max_length: float = 150.0  # [m] of the expert's route, from the ego's start (shorter if the map ends)
+    event: str = "none"
+    event_time: float = 4.0  # [s]
+    blocked_s: float = 20.0  # [s] stopped this long ends the route (Bench2Drive: 60 s on longer routes)
+    deviation_m: float = 30.0  # [m] this far from the route ends it
+
+    def time_limit(self, length: float) -> float:
+        """[s] 20 s plus the route at 3 m/s (Bench2Drive: 4000 ticks = 200 s for ~100 m routes)."""
+        return 20.0 + length / 3.0
+
+    def abilities(self, turn: str | None = None) -> list[str]:
+        out = list(ABILITY_OF_FAMILY[self.family])
+        if self.event == "lead_hard_brake":
+            out.append("Emergency_Brake")
+        if turn == "left" and self.family == "intersection":
+            out.append("Give_Way")  # an unprotected left turn yields to oncoming traffic
+        return out
+
+
+def _v1() -> list[Route]:
+    routes = []
+    for f, family in enumerate(FAMILIES):
+        for k in range(PER_FAMILY):
+            event = "lead_hard_brake" if family == "highway" and k % 2 == 1 else "none"
+            routes.append(Route(f"{family}-{k:02d}", family, SEED_BASE + 1000 * f + k, traffic=TRAFFIC[family][k % 2],
+                                max_length=MAX_LENGTH[family], event=event))
+    return routes
+
+
+def _first(n: int) -> list[Route]:
+    return [r for r in _v1() if int(r.route_id.rsplit("-", 1)[1]) < n]
+
+
+BUILTIN = {"v1": _v1, "dev": lambda: _first(2), "demo": lambda: _first(1)}
+
+
+def validate_route(r: dict, where: str) -> Route:
+    names = {f.name for f in fields(Route)}
+    unknown = set(r) - names
+    if unknown:
+        raise RouteSetError(f"{where}: unknown field(s) {', '.join(sorted(unknown))}; a route has {', '.join(sorted(names))}")
+    for key in ("route_id", "family", "seed"):
+        if key not in r:
+            raise RouteSetError(f"{where}: missing field {key!r}")
+    if r["family"] not in FAMILIES:
+        raise RouteSetError(f"{where}: unknown family {r['family']!r}; choose from {', '.join(FAMILIES)}")
+    if r.get("event", "none") not in EVENTS:
+        raise RouteSetError(f"{where}: unknown event {r['event']!r}; choose from {', '.join(EVENTS)}")
+    if not isinstance(r["seed"], int) or r["seed"] < 0:
+        raise RouteSetError(f"{where}: seed must be a non-negative integer (got {r['seed']!r})")
+    for key, lo in (("traffic", 0.1), ("max_length", 20.0), ("blocked_s", 1.0), ("deviation_m", 1.0)):
+        if key in r and not (isinstance(r[key], (int, float)) and r[key] >= lo):
+            raise RouteSetError(f"{where}: {key} must be a number >= {lo} (got {r[key]!r})")
+    return Route(**r)
+
+
+def load_route_set(name: str) -> tuple[str, list[Route]]:
+    """A built-in set by name or a JSON file; returns (name, routes)."""
+    if name in BUILTIN:
+        return name, BUILTIN[name]()
+    path = Path(name)
+    if not path.suffix == ".json":
+        raise RouteSetError(f"unknown route set {name!r}; choose from {', '.join(BUILTIN)} or pass a .json file")
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise RouteSetError(f"route set file {path} does not exist") from None
+    except (OSError, ValueError) as e:
+        raise RouteSetError(f"route set file {path} is not readable JSON ({e})") from None
+    if not isinstance(data, list) or not data or not all(isinstance(r, dict) for r in data):
+        raise RouteSetError(f"route set file {path} must hold a non-empty JSON list of route objects")
+    routes = [validate_route(r, f"{path} route {i}") for i, r in enumerate(data)]
+    ids = [r.route_id for r in routes]
+    if len(set(ids)) != len(ids):
+        raise RouteSetError(f"route set file {path}: route_id values must be unique")
+    return path.stem, routes
+
+
+def digest(routes: list[Route]) -> str:
+    """A hash of the route definitions, recorded with every result."""
+    return hashlib.sha256(json.dumps([asdict(r) for r in routes], sort_keys=True).encode()).hexdigest()[:16]
