@@ -192,7 +192,7 @@ def _drive(args: argparse.Namespace) -> int:
         checkpoints[name] = path
     refs = tuple(r.strip() for r in args.references.split(",") if r.strip())
     cfg = DriveConfig(routes=args.routes, out=args.out, checkpoints=checkpoints, references=refs,
-                      plan_every=args.plan_every, command=args.command, render_size=args.render_size,
+                      plan_every=args.plan_every, command=args.nav_command, render_size=args.render_size,
                       gif=tuple(g for g in args.gif.split(",") if g), weights=args.weights, max_routes=args.max_routes,
                       workers=args.workers)
     drive(cfg)
@@ -315,7 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated reference policies: expert, constant velocity ('' for none)")
     p.add_argument("--out", default="runs/drive", help="results folder; a killed run continues there route by route")
     p.add_argument("--plan-every", type=int, default=5, help="ticks (10 Hz) between model calls: 5 = 2 Hz, 1 = every tick")
-    p.add_argument("--command", default="horizon", help="navigation command mapping: horizon, target or roadoption")
+    p.add_argument("--command", dest="nav_command", default="horizon", help="navigation command mapping: horizon, target or roadoption")
     p.add_argument("--render-size", type=_image_size, default=(640, 360), help="camera WIDTHxHEIGHT (as the training data)")
     p.add_argument("--gif", default="", help="comma-separated route ids to record as GIFs")
     p.add_argument("--weights", choices=("ema", "raw"), default="ema")

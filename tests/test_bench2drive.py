@@ -132,12 +132,17 @@ class Scene:
         return data
 
 
-def _agent(m, weights, tmp_path, monkeypatch, options: dict):
+def _agent(m, weights, tmp_path, monkeypatch, options: dict, scene: Scene | None = None):
+    """The agent as the evaluator starts it: constructed, given the route's plan, set up; plus its conf string."""
     monkeypatch.setenv("SAVE_PATH", str(tmp_path / "save"))
     opts = tmp_path / "agent.json"
     opts.write_text(json.dumps(options))
     agent = getattr(m, m.get_entry_point())("localhost", 2000)
-    return agent, f"{opts}+{weights}+route_0"
+    conf = f"{opts}+{weights}+route_0"
+    if scene is not None:
+        agent.set_global_plan(*scene.plan())
+        agent.setup(conf)
+    return agent, conf
 
 
 def test_sensors_are_the_bench2drive_rig_and_pass_the_leaderboards_checks(agent_module, weights, tmp_path, monkeypatch):
@@ -165,17 +170,13 @@ def test_sensors_are_the_bench2drive_rig_and_pass_the_leaderboards_checks(agent_
 def test_a_straight_road_steers_straight_and_a_stopped_lead_vehicle_brakes(agent_module, weights, tmp_path, monkeypatch):
     m = agent_module
     scene = Scene(m, speed=8.0)
-    agent, conf = _agent(m, weights, tmp_path, monkeypatch, {"planner": "constant_velocity"})
-    agent.set_global_plan(*scene.plan())
-    agent.setup(conf)
+    agent, _ = _agent(m, weights, tmp_path, monkeypatch, {"planner": "constant_velocity"}, scene)
     controls = [agent.run_step(scene.sensors(t), t / m.HZ) for t in range(25)]
     assert all(isinstance(c, VehicleControl) for c in controls)
     assert max(abs(c.steer) for c in controls[-5:]) < 0.05
     assert agent.last["command"] == 2 and agent.last["plan"][-1] == pytest.approx([0.0, 24.0], abs=0.3)
     stopped = Scene(m, speed=0.0, stopped_lead=True)
-    agent, conf = _agent(m, weights, tmp_path, monkeypatch, {"planner": "constant_velocity"})
-    agent.set_global_plan(*stopped.plan())
-    agent.setup(conf)
+    agent, _ = _agent(m, weights, tmp_path, monkeypatch, {"planner": "constant_velocity"}, stopped)
     c = [agent.run_step(stopped.sensors(t), t / m.HZ) for t in range(3)][-1]
     assert (c.brake, c.throttle) == (1.0, 0.0)
 
@@ -183,9 +184,7 @@ def test_a_straight_road_steers_straight_and_a_stopped_lead_vehicle_brakes(agent
 def test_the_network_runs_end_to_end_and_writes_metric_info(agent_module, weights, tmp_path, monkeypatch):
     m = agent_module
     scene = Scene(m, speed=8.0)
-    agent, conf = _agent(m, weights, tmp_path, monkeypatch, {"command": "roadoption"})
-    agent.set_global_plan(*scene.plan())
-    agent.setup(conf)
+    agent, _ = _agent(m, weights, tmp_path, monkeypatch, {"command": "roadoption"}, scene)
     seen = {}
     real = m.plan_from_infos
 

@@ -3,6 +3,8 @@ nothing written to the output folder."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from echop import cli
@@ -29,7 +31,16 @@ def _cases(train_infos: str, val_infos: str, out: str) -> dict[str, list[str]]:
         "synth: --traffic 9": ["synth", "--out", out, "--scenes", "1", "--traffic", "9"],
         "synth: unknown family": ["synth", "--out", out, "--scenes", "1", "--families", "desert"],
         "prepare: no such dataroot": ["prepare", "--dataroot", f"{out}-root", "--version", "v1.0-mini", "--out", f"{out}/x.pkl"],
+        "prepare: no Bench2Drive clips": ["prepare", "--format", "bench2drive", "--dataroot", str(Path(out).parent),
+                                          "--out", f"{out}/b2d.pkl"],
+        "prepare: nuScenes without --version": ["prepare", "--dataroot", f"{out}-root", "--out", f"{out}/x.pkl"],
         "info: unknown preset": ["info", "--config", "huge"],
+        "drive: unknown route set": ["drive", "--routes", "v9", "--out", out],
+        "drive: --checkpoint without a name": ["drive", "--routes", "demo", "--checkpoint", f"{out}.pt", "--out", out],
+        "drive: no such checkpoint": ["drive", "--routes", "demo", "--checkpoint", f"x={out}.pt", "--out", out],
+        "drive: an info file as checkpoint": ["drive", "--routes", "demo", "--checkpoint", f"x={val_infos}", "--out", out],
+        "drive: unknown command mapping": ["drive", "--routes", "demo", "--command", "north", "--out", out],
+        "drive: unknown reference": ["drive", "--routes", "demo", "--references", "oracle", "--out", out],
         "viz: bad --samples": ["viz", "--checkpoint", f"{out}.pt", "--data", val_infos, "--samples", "a,b", "--out", out],
         "viz: no such checkpoint": ["viz", "--checkpoint", f"{out}.pt", "--data", val_infos, "--out", out],
         "viz: no such infos": ["viz", "--checkpoint", f"{out}.pt", "--data", f"{out}.pkl", "--out", out],
