@@ -52,6 +52,8 @@ class DemoConfig:
     epochs: int = 2  # 960 steps of batch 1
     seed: int = 0
     save_every: int = 50
+    drive_routes: str = "demo"  # closed loop: one route per family of echop drive's v1 set
+    drive_max_routes: int = 0  # 0: all routes of drive_routes
 
     def validate(self) -> None:
         check_settings(self.scenes, self.epochs, self.traffic, self.seed)
@@ -84,6 +86,24 @@ def dataset_summary(root: Path, paths: dict[str, Path]) -> dict:
             "val_samples": len(val), "commands": {c: float(np.mean(cmds == k)) for k, c in enumerate(COMMANDS)}}
 
 
+DRIVE_GIF = "intersection-00"
+
+
+def ensure_driven(cfg: DemoConfig, out: Path, checkpoints: dict[str, str], log=print) -> dict:
+    """``echop drive`` of the references and the trained models on the demo route set, with cameras rendered at
+    the dataset's image size (reused route by route while the checkpoints are the same); returns what the
+    report shows."""
+    from .closed_loop.drive import DriveConfig, drive, markdown
+
+    log(f"[closed loop] echop drive --routes {cfg.drive_routes}: the expert, constant velocity and the three models")
+    res = drive(DriveConfig(routes=cfg.drive_routes, out=str(out / "drive"), checkpoints=checkpoints, gif=(DRIVE_GIF,),
+                            render_size=cfg.image_size, max_routes=cfg.drive_max_routes, restart_stale=True),
+                log=lambda m: log(f"[closed loop] {m}"))
+    return {"table": markdown(res), "results": "drive/results.json", "gif": f"drive/echop/{DRIVE_GIF}.gif",
+            "planners": {k: {m: v.get(m) for m in ("driving_score", "success_rate", "efficiency", "comfort")}
+                         for k, v in res["planners"].items()}}
+
+
 def demo(cfg: DemoConfig = DemoConfig(), log=print) -> Path:
     """Run every stage (each reused when complete); returns the report's path."""
     from .config import departures, load
@@ -113,6 +133,7 @@ def demo(cfg: DemoConfig = DemoConfig(), log=print) -> Path:
     figs = visualize(runs["EchoP"]["checkpoint"], str(paths["val"]), str(out / "figures"), samples,
                      second=runs["SSR"]["checkpoint"], scene=0)
     rel = [str(p.relative_to(out)) for p in figs]
+    closed_loop = ensure_driven(cfg, out, {m: runs[m]["checkpoint"] for m in ("EchoP", "SSR", "ego-status MLP")}, log)
     results = {
         "dataset": dataset_summary(root, paths) | {"traffic": cfg.traffic},
         "budget": {"preset": "tiny", "epochs": cfg.epochs, "steps": runs["EchoP"]["steps"], "batch_size": train_cfg.batch_size,
@@ -122,5 +143,6 @@ def demo(cfg: DemoConfig = DemoConfig(), log=print) -> Path:
         "figures": {"bev": [p for p in rel if Path(p).name.startswith("bev_")],
                     "cams": [p for p in rel if Path(p).name.startswith("cams_")],
                     "animation": next((p for p in rel if p.endswith(".gif")), None)},
+        "closed_loop": closed_loop,
     }
     return write_report(results, out)

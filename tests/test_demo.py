@@ -13,7 +13,7 @@ from echop.demo import DemoConfig, demo
 
 def test_demo_runs_is_interrupted_and_continues(tmp_path, monkeypatch):
     cfg = DemoConfig(data=str(tmp_path / "data"), out=str(tmp_path / "runs"), scenes=5, synth_seed=1, keyframes=10,
-                     image_size=(160, 90), epochs=1, save_every=5)
+                     image_size=(160, 90), epochs=1, save_every=5, drive_max_routes=1)
     # 1. Ctrl-C during the first model's training (the ego-status MLP), at step 7 (its last checkpoint is step 5).
     real_lr_factor = echop.train.lr_factor
 
@@ -59,6 +59,9 @@ def test_demo_runs_is_interrupted_and_continues(tmp_path, monkeypatch):
     assert "L_curbev" in text and (report.parent / results["curves"]).stat().st_size > 1000
     for f in results["figures"]["bev"] + results["figures"]["cams"] + [results["figures"]["animation"]]:
         assert (report.parent / f).stat().st_size > 1000, f
+    assert "## Closed loop (echop drive)" in text and "| expert |" in text and "| EchoP |" in text
+    assert set(results["closed_loop"]["planners"]) == {"expert", "constant velocity", "EchoP", "SSR", "ego-status MLP"}
+    assert (report.parent / results["closed_loop"]["gif"]).stat().st_size > 1000
 
 
 def test_runs_from_another_dataset_or_seed_are_not_continued(tmp_path):
