@@ -62,6 +62,7 @@ def test_a_stopped_lead_vehicle_is_hit_by_constant_velocity_and_the_ego_drives_o
     cv, _, _ = run_route(ConstantVelocityPolicy(), route, cfg)
     assert cv["event_fired"]
     assert len(cv["infractions"]["collisions_vehicle"]) >= 1 and cv["scores"]["score_penalty"] <= 0.6
+    assert cv["collisions"][0]["actor"] == 1  # actors are numbered per route (the same in any process)
     hit = cv["collisions"][0]["time"]
     assert cv["duration_s"] > hit + 1.0  # logged, then driven on (highway-env alone would freeze the ego)
     expert, _, _ = run_route(ExpertPolicy(), route, cfg)
@@ -136,6 +137,27 @@ def test_the_model_sees_the_datasets_inputs_and_the_feature_cache_changes_nothin
             out.append(pol.last_plan_lidar.copy())
         plans[pol.name] = np.array(out)
     assert np.array_equal(plans["tiny"], plans["uncached"])
+
+
+def test_the_ego_status_mlp_plans_the_same_without_renders():
+    from echop.checkpoint import build_model
+    from echop.config import load
+
+    torch.manual_seed(0)
+    cfg = load("tiny", None, ["planner=ego_mlp"])
+    model = build_model(cfg).eval()
+    plans = []
+    for reads_images in (False, True):
+        policy = ModelPolicy(model, cfg, "mlp")
+        policy.reads_images = reads_images  # True: six renders per frame, as a camera model gets
+        ep = Episode(HIGHWAY, SMALL)
+        policy.reset(ep)
+        out = []
+        for _ in range(11):
+            ep.step(policy.act(ep))
+            out.append(policy.last_plan_lidar.copy())
+        plans.append(np.array(out))
+    assert policy.blank is None and np.array_equal(*plans)
 
 
 def _fresh(model, cfg):

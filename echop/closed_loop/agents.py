@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 
+import cv2
 import numpy as np
 import torch
 
@@ -109,17 +110,25 @@ class ConstantVelocityPolicy(WaypointPolicy):
 
 
 class ModelPolicy(WaypointPolicy):
-    """An echop checkpoint in the loop. ``model`` and ``cfg`` come from ``checkpoint.load_model``."""
+    """An echop checkpoint in the loop. ``model`` and ``cfg`` come from ``checkpoint.load_model``. The
+    ego-status MLP reads no image, so its frames carry one grey image instead of six renders (its plans are
+    the same either way; tested)."""
 
     def __init__(self, model, cfg, name: str, plan_every: int = KEYFRAME_TICKS, command: str = "horizon"):
         super().__init__(plan_every, command)
         self.model, self.cfg, self.name = model.eval(), cfg, name
-        if hasattr(model, "backbone"):  # each frame's image features serve three consecutive queues
+        self.reads_images = hasattr(model, "backbone")  # the ego-status MLP reads none
+        if self.reads_images:  # each frame's image features serve three consecutive queues
             model.backbone = FrameFeatureCache(model.backbone)
 
     def reset(self, ep: Episode) -> None:
         super().reset(ep)
         self.frames: dict[int, dict] = {}
+        self.blank: dict[str, bytes] | None = None
+        if not self.reads_images:  # one grey frame of the cameras' size stands in for the renders it would ignore
+            w, h = next(iter(ep.renderer.rig.values())).width, next(iter(ep.renderer.rig.values())).height
+            jpeg = cv2.imencode(".jpg", np.full((h, w, 3), 128, np.uint8))[1].tobytes()
+            self.blank = {cam: jpeg for cam in CAMERAS}
 
     def frame_info(self, ep: Episode, command: int) -> dict:
         """The info of the current tick (``planning_info``) from the simulator's state and the rendered cameras."""
@@ -133,7 +142,7 @@ class ModelPolicy(WaypointPolicy):
         cams = {cam: (np.linalg.inv(lidar2ego) @ ep.rig[cam].sensor_to_ego(), ep.rig[cam].intrinsic) for cam in CAMERAS}
         return planning_info(f"{ep.route.route_id}-{tick}", ep.route.route_id, tick, xy, yaw, prev_xy, prev_yaw,
                              accel=ep.log["accel"][-1], speed=v, yaw_rate=yaw_rate,
-                             steer=steer_feedback(ep.log["steer"][-1]), location=ep.location, jpegs=ep.render(),
+                             steer=steer_feedback(ep.log["steer"][-1]), location=ep.location, jpegs=self.blank or ep.render(),
                              cams=cams, his=history_offsets(ep, tick), command=command)
 
     def plan(self, ep: Episode, command: int) -> np.ndarray:

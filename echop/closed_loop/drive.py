@@ -149,9 +149,9 @@ def run_route(policy, route, cfg: DriveConfig, video: bool = False) -> tuple[dic
         ep = Episode(route, cfg.render_size)
     except RouteBuildError as e:
         raise InputError(str(e)) from None
-    policy.reset(ep)
     frames, error = [], None
     try:
+        policy.reset(ep)
         while not ep.done:
             action = policy.act(ep)
             ep.step(action)

@@ -80,7 +80,7 @@ class Episode:
         self.drivable = prep(self.drivable_area)
         self.rc = RouteCompletion(self.dense)
         self.collisions = CollisionLog()
-        self.tick, self.wreck_since = 0, {}
+        self.tick, self.wreck_since, self.actors = 0, {}, 0
         self.time_limit = route.time_limit(self.length)
         self.log = {k: [] for k in ("pos", "heading", "speed", "accel", "steer", "progress", "traffic_speed")}
         self.metric_info: dict[int, dict] = {}
@@ -207,15 +207,22 @@ class Episode:
                 best, best_d = v, along
         return best
 
+    def _actor_id(self, thing) -> int:
+        """A stable id per vehicle or object of this route, in order of first contact (Python ids are not)."""
+        if not hasattr(thing, "echop_actor_id"):
+            self.actors += 1
+            thing.echop_actor_id = self.actors
+        return thing.echop_actor_id
+
     def _collisions(self) -> None:
         ego = self.ego
         mine = Polygon(ego.polygon()[:4])
-        for k, v in enumerate(self.road.vehicles[1:]):
+        for v in self.road.vehicles[1:]:
             if np.linalg.norm(v.position - ego.position) < 15.0 and mine.intersects(Polygon(v.polygon()[:4])):
-                self.collisions.add(self.t, id(v) % 100003, "vehicle", ego.position, ego.speed)
+                self.collisions.add(self.t, self._actor_id(v), "vehicle", ego.position, ego.speed)
         for o in self.road.objects:
             if getattr(o, "solid", True) and np.linalg.norm(o.position - ego.position) < 15.0 and mine.intersects(Polygon(o.polygon()[:4])):
-                self.collisions.add(self.t, id(o) % 100003, "layout", ego.position, ego.speed)
+                self.collisions.add(self.t, self._actor_id(o), "layout", ego.position, ego.speed)
         ego.crashed = False  # Bench2Drive logs a collision and drives on; highway-env would freeze the ego
 
     def _record_state(self, accel: float, steer: float) -> None:
