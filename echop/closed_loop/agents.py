@@ -18,6 +18,7 @@ Controls -> highway-env: acceleration = throttle x ``THROTTLE_ACCEL`` - brake x 
 from __future__ import annotations
 
 import hashlib
+from abc import ABC, abstractmethod
 
 import cv2
 import numpy as np
@@ -55,7 +56,7 @@ class ExpertPolicy:
         return self.expert.act(ep.t)
 
 
-class WaypointPolicy:
+class WaypointPolicy(ABC):
     """Base of the planners: plan (LiDAR frame), hold, PID. Subclasses implement ``plan``."""
 
     name = "waypoints"
@@ -78,8 +79,9 @@ class WaypointPolicy:
             return lateral_to_index(ep.world_to_lidar(self.target_world))
         return lateral_to_index(ep.world_to_lidar(ep.horizon_point()))
 
+    @abstractmethod
     def plan(self, ep: Episode, command: int) -> np.ndarray:
-        raise NotImplementedError
+        """Waypoints [6, 2] (cumulative, the current LiDAR frame) for the command index."""
 
     def act(self, ep: Episode) -> dict[str, float]:
         self.target_world, self.option = ep.route_planner.run_step(ep.ego.position)
