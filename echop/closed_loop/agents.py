@@ -125,7 +125,7 @@ class ModelPolicy(WaypointPolicy):
 
     def reset(self, ep: Episode) -> None:
         super().reset(ep)
-        self.frames: dict[int, dict] = {}
+        self.queue = FrameQueue(KEYFRAME_TICKS)
         self.blank: dict[str, bytes] | None = None
         if not self.reads_images:  # one grey frame of the cameras' size stands in for the renders it would ignore
             w, h = next(iter(ep.renderer.rig.values())).width, next(iter(ep.renderer.rig.values())).height
@@ -148,11 +148,7 @@ class ModelPolicy(WaypointPolicy):
                              cams=cams, his=history_offsets(ep, tick), command=command)
 
     def plan(self, ep: Episode, command: int) -> np.ndarray:
-        self.frames[ep.tick] = self.frame_info(ep, command)
-        ticks = [ep.tick - k * KEYFRAME_TICKS for k in (3, 2, 1, 0) if ep.tick - k * KEYFRAME_TICKS in self.frames]
-        for old in [k for k in self.frames if k < ep.tick - 3 * KEYFRAME_TICKS]:
-            del self.frames[old]
-        return plan_from_infos(self.model, self.cfg, [self.frames[k] for k in ticks])
+        return plan_from_infos(self.model, self.cfg, self.queue.add(ep.tick, self.frame_info(ep, command)))
 
 
 def planning_info(token: str, scene: str, frame_idx: int, xy: np.ndarray, yaw: float, prev_xy: np.ndarray,
@@ -165,19 +161,42 @@ def planning_info(token: str, scene: str, frame_idx: int, xy: np.ndarray, yaw: f
     for the images as encoded), the past offsets [2, 2] and the command index. Used by ``echop drive`` and
     by the Bench2Drive agent."""
     rot = [float(v) for v in yaw_quaternion(yaw).elements]
-    can = can_bus_from_messages(*(2 * [pose_message(xy, yaw, accel, speed, yaw_rate, frame_idx)]))
-    pose = {"translation": [float(xy[0]), float(xy[1]), 0.0], "rotation": rot}
-    prev = {"translation": [float(prev_xy[0]), float(prev_xy[1]), 0.0],
-            "rotation": [float(v) for v in yaw_quaternion(prev_yaw).elements]}
+    can, lcf = ego_status(xy, yaw, prev_xy, prev_yaw, accel, speed, yaw_rate, steer, location, frame_idx)
     one_hot = np.zeros(3, np.float32)
     one_hot[command] = 1.0
     return {"token": token, "scene_token": scene, "frame_idx": frame_idx, "can_bus": can,
             "cams": {cam: {"data_path": f"<{token} {cam}>", "jpeg": jpegs[cam], "sensor2lidar_rotation": s2l[:3, :3],
                            "sensor2lidar_translation": s2l[:3, 3], "cam_intrinsic": K} for cam, (s2l, K) in cams.items()},
-            "ego2global_translation": pose["translation"], "ego2global_rotation": rot,
+            "ego2global_translation": [float(xy[0]), float(xy[1]), 0.0], "ego2global_rotation": rot,
             "gt_ego_fut_trajs": np.zeros((6, 2), np.float32), "gt_ego_fut_masks": np.zeros(6, np.float32),
             "gt_ego_fut_cmd": one_hot, "gt_ego_his_trajs": np.asarray(his, np.float32),
-            "gt_ego_lcf_feat": lcf_vector(pose, prev, can, speed, steer, location), "fut_valid_flag": False}
+            "gt_ego_lcf_feat": lcf, "fut_valid_flag": False}
+
+
+def ego_status(xy: np.ndarray, yaw: float, prev_xy: np.ndarray | None, prev_yaw: float | None, accel: float, speed: float,
+               yaw_rate: float, steer: float | None, location: str, utime: int) -> tuple[np.ndarray, np.ndarray]:
+    """can_bus [18] and ego_lcf_feat [9] of one frame, built as the dataset builds them from CAN messages: the
+    rear-axle global pose now and 0.5 s earlier (None: none), longitudinal acceleration, speed, global yaw rate
+    and steering-wheel angle. Shared by ``echop drive``, the Bench2Drive agent and the Bench2Drive reader."""
+    can = can_bus_from_messages(*(2 * [pose_message(xy, yaw, accel, speed, yaw_rate, utime)]))
+    pose = {"translation": [float(xy[0]), float(xy[1]), 0.0], "rotation": [float(v) for v in yaw_quaternion(yaw).elements]}
+    prev = None if prev_xy is None else {"translation": [float(prev_xy[0]), float(prev_xy[1]), 0.0],
+                                         "rotation": [float(v) for v in yaw_quaternion(prev_yaw).elements]}
+    return can, lcf_vector(pose, prev, can, speed, steer, location)
+
+
+class FrameQueue:
+    """The live frames the dataset's temporal queue reads: ``spacing`` ticks apart, the last three spacings kept."""
+
+    def __init__(self, spacing: int):
+        self.spacing, self.frames = spacing, {}
+
+    def add(self, index: int, info: dict) -> list[dict]:
+        """Add the frame of tick ``index``; return the queue's frames up to it, oldest first."""
+        self.frames[index] = info
+        for old in [k for k in self.frames if k < index - 3 * self.spacing]:
+            del self.frames[old]
+        return [self.frames[index - k * self.spacing] for k in (3, 2, 1, 0) if index - k * self.spacing in self.frames]
 
 
 def plan_from_infos(model, cfg, infos: list[dict]) -> np.ndarray:

@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 
 from ..data.infos import CAMERAS
-from .agents import planning_info, plan_from_infos
+from .agents import FrameQueue, plan_from_infos, planning_info
 from .pid import PIDConfig, PIDController
 from .route import GeoReference, RoutePlanner, lateral_to_index, roadoption_to_index
 
@@ -139,7 +139,7 @@ class EchoPAgent(AutonomousAgent):
         self.calibrations = camera_calibrations()
         self.step, self.initialized, self.geo, self.route_planner = -1, False, None, None
         self.poses: deque = deque(maxlen=3 * KEYFRAME_TICKS + 1)  # (lidar2global, xy, yaw) per tick
-        self.frames: dict[int, dict] = {}
+        self.queue = FrameQueue(KEYFRAME_TICKS)
         self.metric_info: dict[int, dict] = {}
         self.last_steer = 0.0
         save = os.environ.get("SAVE_PATH")
@@ -221,11 +221,7 @@ class EchoPAgent(AutonomousAgent):
                                  accel=float(accel[0]), speed=speed, yaw_rate=float(-gyro[2]),
                                  steer=self.last_steer * 15.0, location="carla", jpegs=jpegs, cams=self.calibrations,
                                  his=his, command=command)
-            self.frames[self.step] = info
-            for old in [k for k in self.frames if k < self.step - 3 * KEYFRAME_TICKS]:
-                del self.frames[old]
-            ticks = [self.step - k * KEYFRAME_TICKS for k in (3, 2, 1, 0) if self.step - k * KEYFRAME_TICKS in self.frames]
-            plan = plan_from_infos(self.model, self.cfg, [self.frames[k] for k in ticks])
+            plan = plan_from_infos(self.model, self.cfg, self.queue.add(self.step, info))
         steer, throttle, brake, meta = self.pid.control(plan, speed, target)
         self.last_steer = steer
         self.last = {"plan": plan, "target": target, "command": command, "pid": meta}

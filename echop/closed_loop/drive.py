@@ -113,9 +113,16 @@ def _results(spec: dict, cfg: DriveConfig, todo: list):
     """(route, run_route's result) as routes finish: in this process, or over ``cfg.workers`` processes
     (each route's result does not depend on which process drove it)."""
     if cfg.workers <= 1 or len(todo) <= 1:
-        policy = make_policy(spec, cfg)
-        for route in todo:
-            yield route, run_route(policy, route, cfg, video=route.route_id in cfg.gif)
+        import torch
+
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # as in a worker: the float sums, hence the numbers, do not depend on --workers
+        try:
+            policy = make_policy(spec, cfg)
+            for route in todo:
+                yield route, run_route(policy, route, cfg, video=route.route_id in cfg.gif)
+        finally:
+            torch.set_num_threads(threads)
         return
     import multiprocessing as mp
 

@@ -32,7 +32,7 @@ from pyquaternion import Quaternion
 
 from .. import __version__
 from ..labels import FUTURE_STEPS, vad_command
-from .infos import CAMERAS, INFO_FORMAT, InfoError, can_bus_from_messages, lcf_vector
+from .infos import CAMERAS, INFO_FORMAT, InfoError
 
 CAMERA_FOLDERS = {"CAM_FRONT": "rgb_front", "CAM_FRONT_LEFT": "rgb_front_left", "CAM_FRONT_RIGHT": "rgb_front_right",
                   "CAM_BACK": "rgb_back", "CAM_BACK_LEFT": "rgb_back_left", "CAM_BACK_RIGHT": "rgb_back_right"}
@@ -138,24 +138,18 @@ def _agents(cur: Frame, futures: list[Frame | None]) -> dict[str, np.ndarray]:
 
 
 def _can_and_lcf(cur: Frame, prev: Frame | None, timestamp: int) -> tuple[np.ndarray, np.ndarray]:
-    from ..synth.writer import pose_message
+    """can_bus and ego_lcf_feat from the anno's motion, by the builder the agent uses live."""
+    from ..closed_loop.agents import ego_status
 
     a = cur.anno
-    speed = float(a.get("speed") or 0.0)
     acc = np.asarray(a.get("acceleration", [0.0, 0.0, 0.0]), np.float64)[:3]
     fwd_world = np.linalg.inv(cur.world2lidar) @ cur.lidar2ego @ np.array([1.0, 0.0, 0.0, 0.0])  # ego x in world
-    a_lon = float(acc @ fwd_world[:3])
-    w = np.asarray(a.get("angular_velocity", [0.0, 0.0, 0.0]), np.float64)
-    yaw_rate = -math.radians(float(w[2])) if cur.flip[1, 1] < 0 else math.radians(float(w[2]))  # deg/s -> global rad/s
-    xy = cur.ego2global[:2, 3]
-    can = can_bus_from_messages(*(2 * [pose_message(xy, cur.yaw, a_lon, speed, yaw_rate, timestamp)]))
-    q = [float(v) for v in Quaternion(axis=(0, 0, 1), angle=cur.yaw).elements]
-    pose = {"translation": [float(xy[0]), float(xy[1]), 0.0], "rotation": q}
-    p = prev or cur
-    prev_pose = {"translation": [*map(float, p.ego2global[:2, 3]), 0.0],
-                 "rotation": [float(v) for v in Quaternion(axis=(0, 0, 1), angle=p.yaw).elements]}
+    w = float(np.asarray(a.get("angular_velocity", [0.0, 0.0, 0.0]), np.float64)[2])
+    yaw_rate = -math.radians(w) if cur.flip[1, 1] < 0 else math.radians(w)  # CARLA deg/s -> global rad/s
     steer = float(a.get("steer") or 0.0) * 15.0  # as the agent reports it (its last steer x 15)
-    return can, lcf_vector(pose, prev_pose if prev is not None else None, can, speed, steer, "carla")
+    return ego_status(cur.ego2global[:2, 3], cur.yaw, None if prev is None else prev.ego2global[:2, 3],
+                      None if prev is None else prev.yaw, float(acc @ fwd_world[:3]), float(a.get("speed") or 0.0),
+                      yaw_rate, steer, "carla", timestamp)
 
 
 def clip_infos(clip: Path, command_rule: str = "roadoption") -> list[dict]:
