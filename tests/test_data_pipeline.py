@@ -137,6 +137,20 @@ def test_history_is_same_scene_and_never_future(infos):
         alone = PlanningDataset(train, cfg, train=False, indices=[i])._load_images(train[i], None, train[i]["token"])[0]
         assert torch.equal(item["img"][slot], alone), slot
     assert not torch.equal(item["img"][0], item["img"][2])
+    # prev_exists (BEVFormer's prev_bev_exists): False for the first slot and for a frame repeated at a scene start.
+    assert item["prev_exists"].tolist() == [False, True, True]
+    assert ds[start]["prev_exists"].tolist() == [False, False, False]
+    assert ds[start + 1]["prev_exists"].tolist() == [False, False, True]
+    # The future frame's can_bus carries the motion current -> future (spec 2.2), the rest is the future's own.
+    j = ds.future_index(idx)
+    yaw = lambda info: np.degrees(Quaternion(info["ego2global_rotation"]).yaw_pitch_roll[0]) % 360.0
+    f = item["future_can_bus"].double().numpy()
+    moved = np.subtract(train[j]["ego2global_translation"], train[idx]["ego2global_translation"])
+    assert np.linalg.norm(moved[:2]) > 1.0  # the ego does move in these 1.5 s
+    np.testing.assert_allclose(f[:3], moved, atol=1e-3)
+    assert f[17] == pytest.approx(yaw(train[j]) - yaw(train[idx]), abs=1e-3)
+    np.testing.assert_allclose(f[16], np.radians(yaw(train[j])), atol=1e-5)
+    np.testing.assert_allclose(f[7:16], np.asarray(train[j]["can_bus"])[7:16], atol=1e-4)
 
 
 def test_eval_plans_do_not_see_the_future_frame(infos):

@@ -15,7 +15,8 @@ def make_batch(cfg, B=2, Q=3, seed=0):
     K = torch.tensor([[W / 2, 0, W / 2, 0], [0, W / 2, H / 2, 0], [0, 0, 1.0, 0], [0, 0, 0, 1]])
     l2i = K @ to_cam
     return {"img": torch.randn(B, Q, 6, 3, H, W, generator=g), "lidar2img": l2i.repeat(B, Q, 6, 1, 1),
-            "can_bus": torch.zeros(B, Q, 18), "future_img": torch.randn(B, 6, 3, H, W, generator=g),
+            "can_bus": torch.zeros(B, Q, 18), "prev_exists": torch.arange(Q).expand(B, Q) > 0,
+            "future_img": torch.randn(B, 6, 3, H, W, generator=g),
             "future_lidar2img": l2i.repeat(B, 6, 1, 1), "future_can_bus": torch.zeros(B, 18),
             "future_valid": torch.ones(B, dtype=torch.bool), "ego_fut_cmd": torch.eye(3)[torch.arange(B) % 3],
             "ego_fut_trajs": torch.randn(B, 6, 2, generator=g), "ego_fut_masks": torch.ones(B, 6)}
@@ -44,6 +45,25 @@ def test_paper_preset_forward_on_cpu():
         out = model(make_batch(model.cfg, B=1, Q=1))
     assert out["traj"].shape == (1, 6, 2) and out["bev"].shape == (1, 100 * 100, 256)
     assert model.cfg.padded_hw == (384, 640)
+
+
+def test_a_frame_without_prev_exists_is_encoded_without_the_previous_bev():
+    """BEVFormer's prev_bev_exists: in one batch, a sample at a scene start (prev_exists False for its current
+    frame) gets exactly the plan of its current frame alone, while its neighbour keeps its history."""
+    torch.manual_seed(0)
+    model = build("tiny").eval()
+    batch = make_batch(model.cfg, B=2, Q=3)
+    batch["prev_exists"] = torch.tensor([[False, True, True], [False, False, False]])
+    pick = lambda b, q: {k: v[b:b + 1, q] if k in ("img", "lidar2img", "can_bus", "prev_exists") else v[b:b + 1]
+                         for k, v in batch.items()}
+    with torch.no_grad():
+        both = model(batch)["trajs"]
+        alone_with_history = model(pick(0, slice(None)))["trajs"]
+        alone_current_only = model(pick(1, slice(2, 3)))["trajs"]
+        with_history = model(dict(pick(1, slice(None)), prev_exists=torch.tensor([[False, True, True]])))["trajs"]
+    torch.testing.assert_close(both[0:1], alone_with_history, atol=1e-5, rtol=0)
+    torch.testing.assert_close(both[1:2], alone_current_only, atol=1e-5, rtol=0)
+    assert (with_history - alone_current_only).abs().max() > 1e-3  # the history does change the plan
 
 
 def test_overfits_one_batch():

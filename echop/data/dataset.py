@@ -8,10 +8,13 @@ key                    shape                   meaning
 ``img``                [Q, N, 3, H, W] float   normalised RGB; index -1 is the current frame
 ``lidar2img``          [Q, N, 4, 4]            each frame's LiDAR -> pixel, consistent with resize
 ``can_bus``            [Q, 18]                 BEVFormer can_bus with temporal deltas (spec 3.5)
-``prev_exists``        [Q] bool                False where the frame has no earlier frame in the queue
+``prev_exists``        [Q] bool                False where the frame has no earlier frame in the queue (the first
+                                               slot, and a repeated frame at a scene start): the model then runs
+                                               that frame without a previous BEV, as BEVFormer's
+                                               ``prev_bev_exists``
 ``future_img``         [N, 3, H, W]            the frame 3 keyframes later (world-model target)
 ``future_lidar2img``   [N, 4, 4]
-``future_can_bus``     [18]                    deltas w.r.t. nothing (the future BEV has no prev_bev)
+``future_can_bus``     [18]                    deltas current -> future (spec 2.2; zero when there is no future)
 ``future_valid``       [] bool                 False at a scene end: the future is the current frame
 ``ego_fut_trajs``      [6, 2]                  per-step offsets, current LiDAR frame (x right, y fwd)
 ``ego_fut_masks``      [6]
@@ -231,12 +234,11 @@ class PlanningDataset(Dataset):
             if current and self.train and self.cfg.grid_mask and rng.uniform() < self.cfg.grid_mask_prob:
                 img = grid_mask(img, rng)
             imgs.append(img), l2is.append(l2i)
-        cans = self.queue_can_bus(queue)
-        prev_exists = [q > 0 for q in range(len(queue))]
+        prev_exists = [q > 0 and queue[q] != queue[q - 1] for q in range(len(queue))]
         j = self.future_index(index)
         f_img, f_l2i = (imgs[-1], l2is[-1]) if j is None else self._load_images(self.infos[j], None, info["token"])
-        f_can = absolute_can_bus(self.infos[index if j is None else j])
-        f_can[:3], f_can[17] = 0.0, 0.0
+        cans = self.queue_can_bus(queue + [index if j is None else j])  # SSR's queue [h1, h2, current, future]
+        cans, f_can = cans[:-1], cans[-1]
         return PlanningSample(**{
             "img": torch.stack(imgs), "lidar2img": torch.stack(l2is),
             "can_bus": torch.from_numpy(cans).float(), "prev_exists": torch.tensor(prev_exists),

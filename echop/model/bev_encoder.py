@@ -63,15 +63,22 @@ class TemporalSelfAttention(DeformableProjections):
         return off, w
 
     def forward(self, query: torch.Tensor, pos: torch.Tensor, prev_bev: torch.Tensor | None, ref: torch.Tensor,
-                shift: torch.Tensor, shape: tuple[int, int], first_query: torch.Tensor) -> torch.Tensor:
+                shift: torch.Tensor, shape: tuple[int, int], first_query: torch.Tensor,
+                prev_valid: torch.Tensor | None = None) -> torch.Tensor:
         """query, pos, prev_bev: [B, HW, C]; ref: [HW, 2] cell centres in [0, 1]; shift: [B, 2] (x, y) of
         the previous BEV's reference points due to ego motion; first_query [B, HW, C]: the encoder's layer-0
-        query. Returns [B, HW, C].
+        query; prev_valid [B] bool or None (all valid): a sample whose entry is False runs as if it had no
+        previous BEV. Returns [B, HW, C].
 
         Value (BEVFormer as released, spec 4.2): [prev BEV, layer-0 query] when a previous BEV exists (the
         encoder stacks them once for all layers), else [query, query] of the current layer."""
         B, HW, C = query.shape
-        prev, current = (query, query) if prev_bev is None else (prev_bev, first_query)
+        if prev_bev is None:
+            prev, current, has_prev = query, query, query.new_zeros(B, 1)
+        else:
+            has_prev = query.new_ones(B, 1) if prev_valid is None else prev_valid[:, None].to(query.dtype)  # [B, 1]
+            keep = has_prev[:, :, None] > 0  # [B, 1, 1]
+            prev, current = torch.where(keep, prev_bev, query), torch.where(keep, first_query, query)
         q = torch.cat([prev, query + pos], -1)  # [B, HW, 2C]
         M = self.heads
         off, w = self.sampling(q)
@@ -80,7 +87,7 @@ class TemporalSelfAttention(DeformableProjections):
         if self.shift_both:  # BEVFormer/SSR as released: both halves, even without a previous BEV (spec 12)
             refs = (ref + shift[:, None])[:, None].expand(B, 2, HW, 2)
         else:  # only the previous BEV moved with the ego
-            refs = torch.stack([ref.expand(B, HW, 2) + (shift[:, None] if prev_bev is not None else 0), ref.expand(B, HW, 2)], 1)
+            refs = torch.stack([ref.expand(B, HW, 2) + (shift * has_prev)[:, None], ref.expand(B, HW, 2)], 1)
         loc = refs[:, :, :, None, None, None, :] + off.transpose(1, 2) / query.new_tensor([W, H])  # [B, 2, HW, M, 1, P, 2]
         out = ms_deform_attn(value, [shape], loc.flatten(0, 1), w.transpose(1, 2).flatten(0, 1))  # [2B, HW, C]
         out = out.view(B, 2, HW, C).mean(1)
@@ -132,8 +139,8 @@ class EncoderLayer(nn.Module):
         self.ffn = nn.Sequential(nn.Linear(dim, ffn), nn.ReLU(), nn.Dropout(dropout), nn.Linear(ffn, dim), nn.Dropout(dropout))
         self.norms = nn.ModuleList(nn.LayerNorm(dim) for _ in range(3))
 
-    def forward(self, query, pos, prev_bev, ref_2d, shift, shape, feats, ref_cam, visible, first_query):
-        query = self.norms[0](self.tsa(query, pos, prev_bev, ref_2d, shift, shape, first_query))
+    def forward(self, query, pos, prev_bev, ref_2d, shift, shape, feats, ref_cam, visible, first_query, prev_valid):
+        query = self.norms[0](self.tsa(query, pos, prev_bev, ref_2d, shift, shape, first_query, prev_valid))
         query = self.norms[1](self.sca(query, feats, ref_cam, visible))
         return self.norms[2](query + self.ffn(query))
 
@@ -197,10 +204,17 @@ class BEVEncoder(nn.Module):
         return uv, ok.any(-1)
 
     def forward(self, feats: torch.Tensor, lidar2img: torch.Tensor, can_bus: torch.Tensor, image_hw: tuple[int, int],
-                prev_bev: torch.Tensor | None = None) -> torch.Tensor:
+                prev_bev: torch.Tensor | None = None, prev_valid: torch.Tensor | None = None) -> torch.Tensor:
         """feats [B, N, C, Hf, Wf]; lidar2img [B, N, 4, 4]; can_bus [B, 18] (with temporal deltas);
-        image_hw: padded input size. Returns the BEV [B, HW, C]."""
+        image_hw: padded input size; prev_bev [B, HW, C] or None; prev_valid [B] bool or None (all valid):
+        samples marked False are encoded without the previous BEV (BEVFormer drops it at a scene start).
+        Returns the BEV [B, HW, C]."""
         B = feats.shape[0]
+        if prev_bev is not None and prev_valid is not None and not torch.jit.is_tracing():
+            if not bool(prev_valid.any()):
+                prev_bev, prev_valid = None, None
+            elif bool(prev_valid.all()):
+                prev_valid = None
         feats = feats + (self.cams_embeds[None, :, :, None, None] + self.level_embed[None, None, :, None, None])
         query = self.bev_embedding[None].expand(B, -1, -1) + self.can_bus_embedding(can_bus)[:, None]
         pos = self.positional()[None].expand(B, -1, -1)
@@ -209,7 +223,7 @@ class BEVEncoder(nn.Module):
         first_query = query  # [B, HW, C]: TSA's "current" value at every layer when a previous BEV exists
         for layer in self.layers:
             query = layer(query, pos, prev_bev, self.ref_2d, shift, (self.bev_h, self.bev_w), feats, ref_cam, visible,
-                          first_query)
+                          first_query, prev_valid)
         return query
 
     def ego_shift(self, can_bus: torch.Tensor) -> torch.Tensor:

@@ -117,9 +117,10 @@ class EchoP(nn.Module):
 
     # ------------------------------------------------------------------------------------------ stages
     def bev(self, img: torch.Tensor, lidar2img: torch.Tensor, can_bus: torch.Tensor,
-            prev_bev: torch.Tensor | None) -> torch.Tensor:
-        """img [B, N, 3, H, W], lidar2img [B, N, 4, 4], can_bus [B, 18] -> BEV [B, HW, C]."""
-        return self.encoder(self.backbone(img), lidar2img, can_bus, img.shape[-2:], prev_bev)
+            prev_bev: torch.Tensor | None, prev_exists: torch.Tensor | None = None) -> torch.Tensor:
+        """img [B, N, 3, H, W], lidar2img [B, N, 4, 4], can_bus [B, 18], prev_bev [B, HW, C] or None,
+        prev_exists [B] bool (None: all) -> BEV [B, HW, C]."""
+        return self.encoder(self.backbone(img), lidar2img, can_bus, img.shape[-2:], prev_bev, prev_exists)
 
     def plan(self, bev: torch.Tensor, cmd: torch.Tensor, queries: WaypointQueries) -> tuple[torch.Tensor, ...]:
         """BEV + command -> all trajectories [B, N_c, N_t, 2] and the scene tokens S, S_pos [B, N_s, C]."""
@@ -127,15 +128,17 @@ class EchoP(nn.Module):
         return self.decoder(queries, s, s_pos), s, s_pos
 
     @torch.no_grad()
-    def history_bev(self, img: torch.Tensor, lidar2img: torch.Tensor, can_bus: torch.Tensor) -> torch.Tensor | None:
-        """BEV of the history frames [B, Q-1, ...], frame by frame, in eval mode and without gradient."""
+    def history_bev(self, img: torch.Tensor, lidar2img: torch.Tensor, can_bus: torch.Tensor,
+                    prev_exists: torch.Tensor) -> torch.Tensor | None:
+        """BEV of the history frames [B, Q-1, ...], frame by frame, in eval mode and without gradient; a frame
+        whose ``prev_exists`` [B, Q-1] is False starts afresh (no previous BEV)."""
         if img.shape[1] == 0:
             return None
         was_training = self.training
         self.eval()
         prev = None
         for q in range(img.shape[1]):
-            prev = self.bev(img[:, q], lidar2img[:, q], can_bus[:, q], prev)
+            prev = self.bev(img[:, q], lidar2img[:, q], can_bus[:, q], prev, prev_exists[:, q])
         self.train(was_training)
         return prev
 
@@ -153,8 +156,9 @@ class EchoP(nn.Module):
         """Fig. 2. Returns ``traj`` [B, N_t, 2] (commanded mode) and ``trajs`` [B, N_c, N_t, 2]; in training
         also ``losses``, a dict of named terms and their weighted ``total``."""
         cmd = batch["ego_fut_cmd"].argmax(-1)  # [B]
-        prev_bev = self.history_bev(batch["img"][:, :-1], batch["lidar2img"][:, :-1], batch["can_bus"][:, :-1])
-        bev = self.bev(batch["img"][:, -1], batch["lidar2img"][:, -1], batch["can_bus"][:, -1], prev_bev)  # B_t
+        exists = batch["prev_exists"]  # [B, Q]: False at a scene start (BEVFormer's prev_bev_exists)
+        prev_bev = self.history_bev(batch["img"][:, :-1], batch["lidar2img"][:, :-1], batch["can_bus"][:, :-1], exists[:, :-1])
+        bev = self.bev(batch["img"][:, -1], batch["lidar2img"][:, -1], batch["can_bus"][:, -1], prev_bev, exists[:, -1])  # B_t
         trajs, s, _ = self.plan(bev, cmd, self.waypoints)
         traj = select_command(trajs, cmd)
         out = {"trajs": trajs, "traj": traj, "bev": bev}
