@@ -59,6 +59,14 @@ class SkipFirst(Sampler):
         return max(0, len(self.sampler) - self.skip)
 
 
+def shard_sampler(size: int, world: int, rank: int, seed: int, epoch: int) -> DistributedSampler:
+    """This rank's share of an epoch's shuffled order: under DDP the ranks' shards are disjoint, and step k
+    of rank r takes the sample that position k * world + r of one process's order holds."""
+    sampler = DistributedSampler(range(size), num_replicas=world, rank=rank, shuffle=True, seed=seed)
+    sampler.set_epoch(epoch)
+    return sampler
+
+
 def set_training_stats(model: EchoP, dataset: PlanningDataset) -> None:
     """The normalising statistics that ``model.traj_norm`` and ``model.can_bus_norm`` ask for, from the
     training samples: GT offsets per command and step, and the current frame's can_bus (as the training
@@ -150,8 +158,7 @@ def train(cfg: TrainConfig, resume: str | None = None, log=print) -> dict:
 
     done = False
     while epoch < cfg.optim.epochs and not done:
-        sampler = DistributedSampler(dataset, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed)
-        sampler.set_epoch(epoch)
+        sampler = shard_sampler(len(dataset), world, rank, cfg.seed, epoch)
         dataset.set_epoch(epoch)
         loader = DataLoader(dataset, batch_size=cfg.batch_size, sampler=SkipFirst(sampler, in_epoch * cfg.batch_size),
                             num_workers=cfg.workers, collate_fn=collate, pin_memory=device.type == "cuda", drop_last=True,

@@ -363,3 +363,37 @@ def test_the_encoders_pillars_land_where_the_devkit_projects_them(infos, nusc):
     behind = (xy[:, 1] < -5) & (np.abs(xy[:, 0]) < 3)  # cells behind the ego
     assert not visible[0, CAMERAS.index("CAM_FRONT")][torch.from_numpy(behind)].any()
     assert visible[0, CAMERAS.index("CAM_BACK")][torch.from_numpy(behind)].all()
+
+
+def test_commands_follow_the_simulated_route_through_writer_devkit_and_infos(tmp_path):
+    """A scene whose simulated route takes the junction's left exit (highway-env destination o1) must be labelled
+    *left* somewhere and *right* nowhere in its infos, and the right exit (o3) the other way round; the straight
+    exit (o2) straight throughout. The route comes from the simulator, the labels from the devkit's poses: a
+    handedness error in any frame conversion between them swaps left and right."""
+    from echop.synth.generate import SynthConfig, generate
+    from echop.synth.scenarios import build_world
+
+    root = tmp_path / "nuscenes"
+    # Seed 7 gives the three intersection scenes the three exits (chosen by searching build_world's routes).
+    summary = generate(SynthConfig(out=str(root), scenes=3, seed=7, families=("intersection",), keyframes=32,
+                                   width=64, height=36, workers=1))
+    paths = prepare(str(root), summary["version"], str(tmp_path / "infos_{split}.pkl"), log=lambda *_: None)
+    infos = [i for p in paths.values() for i in load_infos(p, str(root))[0]]
+    exits = {"o1": "left", "o2": "straight", "o3": "right"}
+    names = ("right", "left", "straight")  # the command index order
+    seen = set()
+    for scene in summary["scenes"]:
+        exit_ = exits[build_world("intersection", scene["seed"]).route[-1][1]]  # the simulator's own route
+        token = next(s["token"] for s in json.load(open(root / summary["version"] / "scene.json")) if s["name"] == scene["name"])
+        frames = sorted((i for i in infos if i["scene_token"] == token), key=lambda i: i["frame_idx"])
+        commands = {names[int(np.argmax(i["gt_ego_fut_cmd"]))] for i in frames}
+        yaw = [Quaternion(i["ego2global_rotation"]).yaw_pitch_roll[0] for i in frames]
+        turned = np.degrees(np.unwrap(yaw)[-1] - yaw[0])  # global frame, z up: a left turn is counter-clockwise
+        if exit_ == "left":
+            assert "left" in commands and "right" not in commands and turned > 45, (scene["name"], commands, turned)
+        elif exit_ == "right":
+            assert "right" in commands and "left" not in commands and turned < -45, (scene["name"], commands, turned)
+        else:
+            assert commands == {"straight"} and abs(turned) < 10, (scene["name"], commands, turned)
+        seen.add(exit_)
+    assert seen == {"left", "straight", "right"}

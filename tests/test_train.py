@@ -14,7 +14,7 @@ import torch
 from echop import cli
 from echop.config import load
 from echop.checkpoint import CheckpointError, load_checkpoint
-from echop.train import NonFiniteLoss, lr_factor, train
+from echop.train import NonFiniteLoss, lr_factor, shard_sampler, train
 
 
 def _cfg(infos, run_dir, *extra):
@@ -82,14 +82,46 @@ def test_schedule_and_config_errors(capsys):
     assert load("tiny", None, ["model.cfc=false", "optim.lr=1e-3"]).model.cfc is False
 
 
-def test_ddp_two_processes_over_gloo(train_infos, tmp_path):
+def test_ddp_shards_are_disjoint_and_cover_one_processs_order():
+    for size in (7, 8):
+        one = list(shard_sampler(size, 1, 0, seed=3, epoch=2))
+        shards = [list(shard_sampler(size, 2, r, seed=3, epoch=2)) for r in range(2)]
+        assert sorted(one) == list(range(size)) and one != list(range(size))  # shuffled
+        if size % 2 == 0:
+            assert not set(shards[0]) & set(shards[1]) and sorted(shards[0] + shards[1]) == list(range(size))
+        for k in range(size // 2):  # step k of the two ranks = the k-th pair of one process's order (an odd
+            # size pads the last step by repeating one process's first sample)
+            assert [shards[0][k], shards[1][k]] == one[2 * k: 2 * k + 2]
+    assert list(shard_sampler(8, 2, 0, seed=3, epoch=2)) != list(shard_sampler(8, 2, 0, seed=3, epoch=3))
+
+
+def test_ddp_two_processes_at_batch_one_equal_one_process_at_batch_two(train_infos, tmp_path):
+    """Two gloo ranks, batch 1 each, average their gradients: after 3 steps their weights equal one process's at
+    batch 2 (the samples of a step are the same pair, and every loss is a mean over samples). Fails if the ranks
+    trained on the same shard, or if DDP did not average."""
+    common = ["subset=4", "max_steps=3", "data.photometric=true"]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29533", "-m", "echop.cli",
-           "train", "--preset", "tiny", f"train_infos={train_infos}", f"run_dir={tmp_path / 'ddp'}", "max_steps=2"]
+           "train", "--preset", "tiny", f"train_infos={train_infos}", f"run_dir={tmp_path / 'ddp'}", "batch_size=1", *common]
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
-    ckpt = load_checkpoint(sorted((tmp_path / "ddp" / "checkpoints").glob("step_*.pt"))[-1])
-    assert ckpt["step"] == 2
+    ddp = load_checkpoint(sorted((tmp_path / "ddp" / "checkpoints").glob("step_*.pt"))[-1])
+    single = load_checkpoint(train(_cfg(train_infos, tmp_path / "one", "batch_size=2", *common), log=lambda *_: None)
+                             ["last_checkpoint"])
+    alone = load_checkpoint(train(_cfg(train_infos, tmp_path / "alone", "batch_size=1", *common), log=lambda *_: None)
+                            ["last_checkpoint"])
+    assert ddp["step"] == single["step"] == 3
+    trained = [k for k in single["model"] if not torch.equal(single["model"][k], alone["model"][k])]
+    assert len(trained) > 10
+    # Within fp32 tolerance: gloo sums the gradients in another order than a batch of two does, and AdamW divides
+    # each gradient by its own magnitude, so elements whose exact gradient is zero (the attention key biases: a
+    # softmax ignores them) take rounding-noise steps of up to a learning rate. Count the elements that moved.
+    moved = lambda a, b: sum(int(((a[k] - b[k]).abs() > 1e-6).sum()) for k in b)
+    worst = max(float((ddp["model"][k] - single["model"][k]).abs().max()) for k in single["model"])
+    apart = max(float((alone["model"][k] - single["model"][k]).abs().max()) for k in trained)
+    n_ddp, n_alone = moved(ddp["model"], single["model"]), moved(alone["model"], single["model"])
+    assert n_ddp < 0.01 * n_alone, (n_ddp, n_alone)
+    assert worst < 0.25 * apart, (worst, apart)
 
 
 def test_eval_writes_predictions_metrics_and_consistency(train_infos, infos, tmp_path, capsys):
