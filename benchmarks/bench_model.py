@@ -1,11 +1,15 @@
-"""Model speed on the CPU (2 threads, batch 1); prints JSON, asserts nothing.
+"""Model speed on the CPU (2 threads, batch 1); prints JSON, asserts nothing. Every ratio compares two
+variants measured in this run, interleaved so that drifts of the machine affect both alike.
 
-    python -m benchmarks.bench_model [--presets tiny paper] [--iters 3]
+    python -m benchmarks.bench_model [--presets tiny paper] [--iters 3] [--skip-train-paper]
 
-1. Eval forward latency per stage (backbone, BEV encoder, head) for each preset.
-2. Training step time (forward + backward + AdamW step) with cfc on and off, and their ratio.
-3. Deformable-attention forward + backward at the paper's SCA shapes, with and without the
-   visible-query selection.
+1. Deformable attention alone at the paper's TSA and SCA shapes: the grid_sample reference against the gather
+   path, forward and forward + backward, with their max abs differences.
+2. Eval forward per stage (backbone, BEV encoder, head) for each preset: "reference" (grid_sample attention,
+   BatchNorm as trained, no_grad) against "fast" (gather attention, BatchNorm folded, channels-last,
+   inference_mode).
+3. Training step (forward + backward + AdamW) with cfc on and off, each with both attention paths; training
+   samples/s at the tiny preset.
 """
 
 from __future__ import annotations
@@ -18,96 +22,149 @@ from dataclasses import replace
 
 import torch
 
-from echop.model.bev_encoder import SpatialCrossAttention
+from echop.model.deformable_attention import ms_deform_attn_gather, ms_deform_attn_reference
 from echop.model.echop import PRESETS, EchoP
 
 from tests.test_model import make_batch
 
 
-def timed(fn, iters: int) -> float:
-    fn()  # warm-up
-    t0 = time.perf_counter()
-    for _ in range(iters):
-        fn()
-    return (time.perf_counter() - t0) / iters
+def interleaved(fns: dict, iters: int) -> dict:
+    """Median seconds per call of each function, calls interleaved round by round (the first round warms up)."""
+    times = {k: [] for k in fns}
+    for r in range(iters + 1):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            if r:
+                times[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in times.items()}
 
 
-def stage_latency(model: EchoP, iters: int) -> dict:
-    model.eval()
-    batch = make_batch(model.cfg, B=1, Q=1)
+# ---------------------------------------------------------------------------------------------- kernels
+def kernel_inputs(shapes: list[tuple[int, int]], B: int, Q: int, M: int, P: int, spread: float) -> tuple:
+    g = torch.Generator().manual_seed(0)
+    D, L = 256 // M, len(shapes)
+    S = sum(h * w for h, w in shapes)
+    value = torch.randn(B, S, M, D, generator=g)
+    loc = 0.5 + spread * (torch.rand(B, Q, M, L, P, 2, generator=g) - 0.5)
+    weights = torch.softmax(torch.randn(B, Q, M, L * P, generator=g), -1).view(B, Q, M, L, P)
+    return value, shapes, loc, weights
+
+
+KERNEL_SHAPES = {
+    # TSA: 10000 BEV queries; the queue's two 100x100 BEVs are two levels; points within a few cells.
+    "tsa": dict(shapes=[(100, 100), (100, 100)], B=1, Q=10000, M=8, P=4, spread=0.1),
+    # SCA: 6 cameras x the queries each sees (about 2500: a cell is seen by 1-2 of them), one 12x20 map (C5 of
+    # 640x384), 8 points (4 pillar heights x 2).
+    "sca": dict(shapes=[(12, 20)], B=6, Q=2500, M=8, P=8, spread=1.0),
+}
+
+
+def kernel_timing(name: str, iters: int) -> dict:
+    value, shapes, loc, weights = kernel_inputs(**KERNEL_SHAPES[name])
+    impls = {"reference": ms_deform_attn_reference, "gather": ms_deform_attn_gather}
+    with torch.no_grad():
+        fwd = interleaved({k: (lambda f=f: f(value, shapes, loc, weights)) for k, f in impls.items()}, iters)
+    leaves = [t.clone().requires_grad_(True) for t in (value, loc, weights)]
+    grad = torch.randn(value.shape[0], loc.shape[1], value.shape[2] * value.shape[3])
+
+    def fwd_bwd(f):
+        out = f(leaves[0], shapes, leaves[1], leaves[2])
+        return (out, *torch.autograd.grad(out, leaves, grad))
+
+    both = interleaved({k: (lambda f=f: fwd_bwd(f)) for k, f in impls.items()}, iters)
+    a, b = fwd_bwd(impls["gather"]), fwd_bwd(impls["reference"])
+    diffs = {k: float((x - y).abs().max()) for k, x, y in zip(("out", "grad_value", "grad_loc", "grad_weights"), a, b)}
+    scale = {k: float(y.abs().max()) for k, y in zip(("out", "grad_value", "grad_loc", "grad_weights"), b)}
+    return {"shapes": {k: v for k, v in KERNEL_SHAPES[name].items() if k != "spread"},
+            "forward_s": {k: round(v, 4) for k, v in fwd.items()}, "forward_speedup": round(fwd["reference"] / fwd["gather"], 2),
+            "fwd_bwd_s": {k: round(v, 4) for k, v in both.items()}, "fwd_bwd_speedup": round(both["reference"] / both["gather"], 2),
+            "max_abs_diff": diffs, "max_abs_of_reference": scale}
+
+
+# ---------------------------------------------------------------------------------------------- model
+def fast_copy(preset: str, fast: bool) -> EchoP:
+    torch.manual_seed(0)
+    model = EchoP(PRESETS[preset]()).eval()
+    if fast:
+        model.backbone.prepare_for_inference()
+    else:
+        model.encoder.set_attention_impl("reference")
+    return model
+
+
+def stage_latency(preset: str, iters: int) -> dict:
+    models = {"reference": fast_copy(preset, False), "fast": fast_copy(preset, True)}
+    batch = make_batch(models["fast"].cfg, B=1, Q=1)
     img, l2i, can = batch["img"][:, -1], batch["lidar2img"][:, -1], batch["can_bus"][:, -1]
     cmd = batch["ego_fut_cmd"].argmax(-1)
+    modes = {"reference": torch.no_grad, "fast": torch.inference_mode}
+    out = {}
     with torch.no_grad():
-        feats = model.backbone(img)
-        bev = model.encoder(feats, l2i, can, img.shape[-2:], None)
-        t_backbone = timed(lambda: model.backbone(img), iters)
-        t_encoder = timed(lambda: model.encoder(feats, l2i, can, img.shape[-2:], None), iters)
-        t_head = timed(lambda: model.plan(bev, cmd, model.waypoints), iters)
-        t_total = timed(lambda: model(batch), iters)
-    return {"backbone_s": round(t_backbone, 4), "bev_encoder_s": round(t_encoder, 4), "head_s": round(t_head, 4),
-            "forward_s": round(t_total, 4)}
+        feats = models["fast"].backbone(img)
+        bev = models["fast"].encoder(feats, l2i, can, img.shape[-2:], None)
+        plans = {k: m(batch)["traj"] for k, m in models.items()}
+    stages = {
+        "backbone_s": lambda m: m.backbone(img),
+        "bev_encoder_s": lambda m: m.encoder(feats, l2i, can, img.shape[-2:], None),
+        "head_s": lambda m: m.plan(bev, cmd, m.waypoints),
+        "forward_s": lambda m: m(batch),
+    }
+    for stage, fn in stages.items():
+        def run(k):
+            with modes[k]():
+                fn(models[k])
+        t = interleaved({k: (lambda k=k: run(k)) for k in models}, iters)
+        out[stage] = {k: round(v, 4) for k, v in t.items()} | {"speedup": round(t["reference"] / t["fast"], 2)}
+    out["max_abs_traj_diff_m"] = float((plans["reference"] - plans["fast"]).abs().max())
+    return out
 
 
 def train_steps(preset: str, iters: int) -> dict:
-    """Median training-step time with cfc on and off: the two models share their initial weights and their
-    steps are interleaved, so that drifts of the machine affect both alike."""
+    """Median training-step time with cfc on and off and both attention paths: the models share their
+    initial weights, and their steps are interleaved."""
     models, opts = {}, {}
     for cfc in (True, False):
-        torch.manual_seed(0)
-        models[cfc] = EchoP(replace(PRESETS[preset](), cfc=cfc)).train()
-        opts[cfc] = torch.optim.AdamW([p for p in models[cfc].parameters() if p.requires_grad], lr=1e-4)
-    batch = make_batch(models[True].cfg, B=1, Q=3)
-    times = {True: [], False: []}
-    for k in range(iters + 1):
-        for cfc in (True, False):
-            t0 = time.perf_counter()
-            loss = models[cfc](batch)["losses"]["total"]
-            opts[cfc].zero_grad()
-            loss.backward()
-            opts[cfc].step()
-            if k:  # the first round warms up
-                times[cfc].append(time.perf_counter() - t0)
-    on, off = statistics.median(times[True]), statistics.median(times[False])
-    return {"cfc_on_s": round(on, 3), "cfc_off_s": round(off, 3), "ratio": round(on / off, 3)}
+        for impl in ("reference", "gather"):
+            torch.manual_seed(0)
+            m = EchoP(replace(PRESETS[preset](), cfc=cfc)).train()
+            m.encoder.set_attention_impl(impl)
+            models[cfc, impl] = m
+            opts[cfc, impl] = torch.optim.AdamW([p for p in m.parameters() if p.requires_grad], lr=1e-4)
+    batch = make_batch(models[True, "gather"].cfg, B=1, Q=3)
 
+    def step(key):
+        loss = models[key](batch)["losses"]["total"]
+        opts[key].zero_grad()
+        loss.backward()
+        opts[key].step()
 
-def sca_timing(select_visible: bool, iters: int) -> float:
-    """Paper SCA shapes: 10000 queries, 6 cameras, 12x20 features, 256 channels, 8 heads, 8 points."""
-    torch.manual_seed(0)
-    sca = SpatialCrossAttention(256, 8, 8, 4, 0.0, select_visible)
-    B, N, HW = 1, 6, 10000
-    query = torch.randn(B, HW, 256, requires_grad=True)
-    feats = torch.randn(B, N, 256, 12, 20, requires_grad=True)
-    ref = torch.rand(B, N, HW, 4, 2)
-    # Each cell is seen by one or two cameras, as with the nuScenes rig (about 1/4 of the cells per camera).
-    cam_of_cell = torch.arange(HW) % N
-    visible = torch.zeros(B, N, HW, dtype=torch.bool)
-    visible[0, cam_of_cell, torch.arange(HW)] = True
-    half = torch.arange(0, HW, 2)
-    visible[0, (cam_of_cell[half] + 1) % N, half] = True
-
-    def step():
-        out = sca(query, feats, ref, visible)
-        out.sum().backward()
-
-    return timed(step, iters)
+    t = interleaved({key: (lambda key=key: step(key)) for key in models}, iters)
+    name = lambda cfc, impl: f"cfc_{'on' if cfc else 'off'}_{impl}_s"
+    return {name(*k): round(v, 3) for k, v in t.items()} | {
+        "cfc_on_over_off": round(t[True, "gather"] / t[False, "gather"], 3),
+        "samples_per_s_cfc_on": {impl: round(1 / t[True, impl], 2) for impl in ("reference", "gather")},
+        "gather_speedup_cfc_on": round(t[True, "reference"] / t[True, "gather"], 2)}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--presets", nargs="+", default=["tiny", "paper"])
     ap.add_argument("--iters", type=int, default=3)
+    ap.add_argument("--skip-train-paper", action="store_true", help="the paper training steps take minutes")
     args = ap.parse_args()
     torch.set_num_threads(2)
-    out = {"threads": torch.get_num_threads(), "batch": 1, "eval_forward": {}, "train_step": {}}
+    out = {"threads": torch.get_num_threads(), "batch": 1, "kernels": {}, "eval_forward": {}, "train_step": {}}
+    for name in KERNEL_SHAPES:
+        out["kernels"][name] = kernel_timing(name, args.iters)
+        print(json.dumps({name: out["kernels"][name]}), flush=True)
     for preset in args.presets:
-        torch.manual_seed(0)
-        out["eval_forward"][preset] = stage_latency(EchoP(PRESETS[preset]()), args.iters)
+        out["eval_forward"][preset] = stage_latency(preset, args.iters)
         print(json.dumps({preset: out["eval_forward"][preset]}), flush=True)
+        if preset == "paper" and args.skip_train_paper:
+            continue
         out["train_step"][preset] = train_steps(preset, args.iters)
         print(json.dumps({preset: out["train_step"][preset]}), flush=True)
-    sel, full = sca_timing(True, args.iters), sca_timing(False, args.iters)
-    out["sca_fwd_bwd_paper_shapes"] = {"visible_selection_s": round(sel, 3), "all_queries_s": round(full, 3)}
     print(json.dumps(out, indent=1))
 
 

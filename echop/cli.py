@@ -114,6 +114,12 @@ def _export_weights(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export(args: argparse.Namespace) -> int:
+    from .export import run_export
+
+    return run_export(args)
+
+
 def _ablate(args: argparse.Namespace) -> int:
     from .ablate import ablate
 
@@ -261,6 +267,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="path ending in .safetensors")
     p.add_argument("--weights", choices=("ema", "raw"), default="ema")
     p.set_defaults(func=_export_weights)
+
+    p = sub.add_parser("export", help="the inference path (six images, lidar2img, can_bus, previous BEV, command -> "
+                       "trajectory, BEV) as ONNX, checked with onnxruntime, or as a torch.export program")
+    p.add_argument("--checkpoint", required=True, help="a training checkpoint or .safetensors of EchoP/SSR")
+    p.add_argument("--format", choices=("onnx", "torch-export"), default="onnx")
+    p.add_argument("--out", default="runs/export/echop.onnx", help="file to write (.onnx, or .pt2 for torch-export)")
+    p.add_argument("--weights", choices=("ema", "raw"), default="ema")
+    p.add_argument("--opset", type=int, default=18)
+    p.add_argument("--check", metavar="INFOS", help="an info pickle: compare onnxruntime with PyTorch on its first samples")
+    p.add_argument("--check-samples", type=int, default=8)
+    p.set_defaults(func=_export)
 
     p = sub.add_parser("ablate", help="train + evaluate the ablation list and write one comparison table")
     p.add_argument("--preset", default="tiny")

@@ -1,12 +1,15 @@
-"""Deformable attention against a direct loop-based bilinear reference, forward and backward."""
+"""Deformable attention: both formulations against a direct loop-based bilinear reference (float64), the
+gather path against the grid_sample reference in float32 at the paper's TSA and SCA structure, forward and
+backward, and the choice between them."""
 
 from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
-from echop.model.deformable_attention import ms_deform_attn
+from echop.model.deformable_attention import ms_deform_attn, ms_deform_attn_gather, ms_deform_attn_reference
 
 
 def reference(value, shapes, loc, weights):
@@ -34,7 +37,8 @@ def reference(value, shapes, loc, weights):
     return out.reshape(B, Q, M * D)
 
 
-def test_matches_loop_reference_forward_and_backward():
+@pytest.mark.parametrize("impl", ["reference", "gather"])
+def test_matches_loop_reference_forward_and_backward(impl):
     g = torch.Generator().manual_seed(0)
     shapes = [(4, 5), (2, 3)]
     B, Q, M, D, P = 2, 3, 2, 4, 3
@@ -46,7 +50,7 @@ def test_matches_loop_reference_forward_and_backward():
     loc.requires_grad_(True)
     weights = torch.softmax(torch.randn(B, Q, M, len(shapes) * P, generator=g, dtype=torch.float64), -1)
     weights = weights.view(B, Q, M, len(shapes), P).detach().requires_grad_(True)
-    out = ms_deform_attn(value, shapes, loc, weights)
+    out = ms_deform_attn(value, shapes, loc, weights, impl)
     ref = reference(value, shapes, loc, weights)
     torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
     grad = torch.randn(out.shape, generator=g, dtype=torch.float64)
@@ -56,8 +60,55 @@ def test_matches_loop_reference_forward_and_backward():
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
 
 
-def test_point_at_a_pixel_centre_returns_that_value():
+@pytest.mark.parametrize("impl", ["reference", "gather"])
+def test_point_at_a_pixel_centre_returns_that_value(impl):
     value = torch.arange(12.0).view(1, 12, 1, 1)  # one 3x4 map, 1 head, 1 channel
     loc = torch.tensor([(1 + 0.5) / 4, (2 + 0.5) / 3]).view(1, 1, 1, 1, 1, 2)  # pixel (row 2, col 1)
-    out = ms_deform_attn(value, [(3, 4)], loc, torch.ones(1, 1, 1, 1, 1))
+    out = ms_deform_attn(value, [(3, 4)], loc, torch.ones(1, 1, 1, 1, 1), impl)
     assert out.item() == 9.0
+    corner = torch.tensor([-0.5 / 4, -0.5 / 3]).view(1, 1, 1, 1, 1, 2)  # one pixel outside: all four taps are zeros
+    assert ms_deform_attn(value, [(3, 4)], corner, torch.ones(1, 1, 1, 1, 1), impl).item() == 0.0
+
+
+@pytest.mark.parametrize("name, shapes, M, P, B, spread", [
+    ("TSA: 2 queue frames of a 100x100 BEV as 2 levels", [(100, 100), (100, 100)], 8, 4, 1, 0.1),
+    ("SCA: one 12x20 camera map, 8 points", [(12, 20)], 8, 8, 6, 1.0),
+])
+def test_gather_matches_the_reference_in_float32(name, shapes, M, P, B, spread):
+    """Max abs error <= 1e-5 for the outputs and the value gradients. The gradients of the locations (of the
+    order of the map size: a location in [0, 1] spans W pixels, up to 10^3 here) and of the weights (sums of
+    D-channel dot products, up to 20) are bounded by 1e-5 of their largest entry: in float32 the reference
+    itself misses its float64 result by more than that (2.6e-4 and 3.0e-5 at the SCA shapes)."""
+    g = torch.Generator().manual_seed(1)
+    Q, D, L = 300, 32, len(shapes)
+    S = sum(h * w for h, w in shapes)
+    value = torch.randn(B, S, M, D, generator=g, requires_grad=True)
+    loc = (0.5 + spread * (torch.rand(B, Q, M, L, P, 2, generator=g) - 0.5) * 1.2).requires_grad_(True)  # some outside
+    weights = torch.softmax(torch.randn(B, Q, M, L * P, generator=g), -1).view(B, Q, M, L, P).requires_grad_(True)
+    grad = torch.randn(B, Q, M * D, generator=g)
+    results = {}
+    for impl, fn in (("gather", ms_deform_attn_gather), ("reference", ms_deform_attn_reference)):
+        out = fn(value, shapes, loc, weights)
+        results[impl] = (out, *torch.autograd.grad(out, (value, loc, weights), grad))
+    (o1, v1, l1, w1), (o2, v2, l2, w2) = results["gather"], results["reference"]
+    with torch.no_grad():  # inference takes embedding_bag where training may take the dense matmul
+        o3 = ms_deform_attn_gather(value, shapes, loc, weights)
+    for a, b in ((o1, o2), (o3, o2), (v1, v2)):
+        assert (a - b).abs().max() <= 1e-5, name
+    for a, b in ((l1, l2), (w1, w2)):
+        assert (a - b).abs().max() <= 1e-5 * b.abs().max(), name
+    assert o1.abs().max() > 0.1 and l2.abs().max() > 1.0  # not a vacuous comparison
+
+
+def test_auto_picks_gather_and_the_reference_while_tracing(monkeypatch):
+    import echop.model.deformable_attention as da
+
+    calls = []
+    monkeypatch.setattr(da, "ms_deform_attn_gather", lambda *a: calls.append("gather") or ms_deform_attn_gather(*a))
+    monkeypatch.setattr(da, "ms_deform_attn_reference", lambda *a: calls.append("reference") or ms_deform_attn_reference(*a))
+    value, loc, w = torch.randn(1, 12, 1, 2), torch.rand(1, 3, 1, 1, 2, 2), torch.full((1, 3, 1, 1, 2), 0.5)
+    da.ms_deform_attn(value, [(3, 4)], loc, w)
+    torch.jit.trace(lambda v, l, a: da.ms_deform_attn(v, [(3, 4)], l, a), (value, loc, w), check_trace=False)
+    assert calls == ["gather", "reference"]
+    with pytest.raises(ValueError, match="unknown deformable-attention implementation 'cuda'"):
+        da.ms_deform_attn(value, [(3, 4)], loc, w, "cuda")

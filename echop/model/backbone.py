@@ -12,6 +12,7 @@ from pathlib import Path
 import torch
 import torchvision
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 C5_CHANNELS = {18: 512, 34: 512, 50: 2048, 101: 2048}
 
@@ -61,8 +62,29 @@ class Backbone(nn.Module):
             if isinstance(m, nn.BatchNorm2d):
                 for p in m.parameters():
                     p.requires_grad_(False)
+        self.inference_only, self.channels_last = False, False
+
+    def prepare_for_inference(self, channels_last: bool = True) -> None:
+        """Inference only, in place: fold every (frozen) BatchNorm into the convolution before it and, with
+        ``channels_last``, keep the activations NHWC, the layout oneDNN's convolutions run fastest in. The
+        outputs equal the unfolded backbone's to float rounding; its state dict no longer loads into it."""
+        self.eval()
+        for module in self.modules():
+            pairs = [(f"conv{k}", f"bn{k}") for k in (1, 2, 3)]
+            if isinstance(module, nn.Sequential) and len(module) >= 2 and isinstance(module[1], nn.BatchNorm2d):
+                pairs.append(("0", "1"))  # the stem and the downsample shortcuts
+            for conv_name, bn_name in pairs:
+                conv, bn = getattr(module, conv_name, None), getattr(module, bn_name, None)
+                if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
+                    setattr(module, conv_name, fuse_conv_bn_eval(conv, bn))
+                    setattr(module, bn_name, nn.Identity())
+        if channels_last:
+            self.to(memory_format=torch.channels_last)
+        self.inference_only, self.channels_last = True, channels_last
 
     def train(self, mode: bool = True) -> Backbone:
+        if mode and self.inference_only:
+            raise RuntimeError("this backbone was prepared for inference (batch norm folded): build a fresh model to train")
         super().train(mode)
         for m in self.modules():  # frozen BN: always the running statistics
             if isinstance(m, nn.BatchNorm2d):
@@ -71,6 +93,9 @@ class Backbone(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         B, N = images.shape[:2]
-        x = self.layers(self.stem(images.flatten(0, 1)))  # [B*N, C5, H/32, W/32]
+        x = images.flatten(0, 1)
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        x = self.layers(self.stem(x))  # [B*N, C5, H/32, W/32]
         x = self.fpn(self.lateral(x))  # [B*N, C, H/32, W/32]
         return x.view(B, N, *x.shape[1:])

@@ -12,7 +12,7 @@ import math
 import torch
 from torch import nn
 
-from .deformable_attention import ms_deform_attn
+from .deformable_attention import IMPLEMENTATIONS, exporting, ms_deform_attn
 
 
 def _init_offsets(linear: nn.Linear, heads: int, groups: int, points: int) -> None:
@@ -39,6 +39,7 @@ class DeformableProjections(nn.Module):
         self.value_proj = nn.Linear(dim, dim)
         self.output_proj = nn.Linear(dim, dim)
         self.dropout = nn.Dropout(dropout)
+        self.attn_impl = "auto"  # deformable_attention.IMPLEMENTATIONS; a runtime choice, not a weight
         _init_offsets(self.offsets, heads, groups, points)
         nn.init.zeros_(self.weights.weight), nn.init.zeros_(self.weights.bias)
         for lin in (self.value_proj, self.output_proj):
@@ -82,15 +83,17 @@ class TemporalSelfAttention(DeformableProjections):
         q = torch.cat([prev, query + pos], -1)  # [B, HW, 2C]
         M = self.heads
         off, w = self.sampling(q)
-        value = self.value_proj(torch.stack([prev, current], 1).flatten(0, 1)).view(2 * B, HW, M, C // M)
+        # The two queue frames are the two "levels" of one deformable attention, each point weighted by half:
+        # the sum over levels is BEVFormer's mean over the queue.
+        value = self.value_proj(torch.stack([prev, current], 1)).view(B, 2 * HW, M, C // M)  # [B, 2HW, M, D]
         H, W = shape
         if self.shift_both:  # BEVFormer/SSR as released: both halves, even without a previous BEV (spec 12)
             refs = (ref + shift[:, None])[:, None].expand(B, 2, HW, 2)
         else:  # only the previous BEV moved with the ego
             refs = torch.stack([ref.expand(B, HW, 2) + (shift * has_prev)[:, None], ref.expand(B, HW, 2)], 1)
-        loc = refs[:, :, :, None, None, None, :] + off.transpose(1, 2) / query.new_tensor([W, H])  # [B, 2, HW, M, 1, P, 2]
-        out = ms_deform_attn(value, [shape], loc.flatten(0, 1), w.transpose(1, 2).flatten(0, 1))  # [2B, HW, C]
-        out = out.view(B, 2, HW, C).mean(1)
+        loc = refs.transpose(1, 2)[:, :, :, None, None, :] + off[:, :, :, :, 0] / query.new_tensor([W, H])  # [B, HW, 2, M, P, 2]
+        out = ms_deform_attn(value, [shape, shape], loc.transpose(2, 3), 0.5 * w[:, :, :, :, 0].transpose(2, 3),
+                             self.attn_impl)  # [B, HW, C]
         return query + self.dropout(self.output_proj(out))
 
 
@@ -110,7 +113,8 @@ class SpatialCrossAttention(DeformableProjections):
         N, Hf, Wf = feats.shape[1], feats.shape[3], feats.shape[4]
         M, P, Z = self.heads, self.points, self.num_z
         value = self.value_proj(feats.flatten(3).transpose(2, 3)).view(B * N, Hf * Wf, M, C // M)
-        if self.select_visible:  # gather only the queries each camera sees (BEVFormer's rebatching)
+        if self.select_visible and not exporting():  # gather only the queries each camera sees (BEVFormer's
+            # rebatching; its size depends on the data, so an exported graph takes all queries, masked alike)
             counts = visible.sum(-1)  # [B, N]
             L = max(int(counts.max()), 1)
             order = torch.argsort(visible.to(torch.int8), dim=-1, descending=True, stable=True)[..., :L]  # [B, N, L]
@@ -124,7 +128,7 @@ class SpatialCrossAttention(DeformableProjections):
         off = self.offsets(q).view(B, N, L, M, 1, P // Z, Z, 2) / query.new_tensor([Wf, Hf])
         loc = (r[:, :, :, None, None, None] + off).view(B * N, L, M, 1, P, 2)
         w = self.weights(q).view(B, N, L, M, 1, P).softmax(-1).view(B * N, L, M, 1, P)
-        out = ms_deform_attn(value, [(Hf, Wf)], loc, w).view(B, N, L, C) * valid[..., None]
+        out = ms_deform_attn(value, [(Hf, Wf)], loc, w, self.attn_impl).view(B, N, L, C) * valid[..., None]
         slots = query.new_zeros(B, N, HW, C).scatter_add(2, order[..., None].expand(B, N, L, C), out).sum(1)
         seen = visible.sum(1).clamp(min=1)[..., None]  # cameras that see each cell
         return query + self.dropout(self.output_proj(slots / seen))
@@ -172,6 +176,15 @@ class BEVEncoder(nn.Module):
         i, j = torch.meshgrid(torch.arange(bev_h), torch.arange(bev_w), indexing="ij")
         self.register_buffer("ref_2d", torch.stack([(j.flatten() + 0.5) / bev_w, (i.flatten() + 0.5) / bev_h], -1), persistent=False)
 
+    def set_attention_impl(self, impl: str) -> None:
+        """The deformable-attention formulation of every TSA and SCA ("auto", "gather" or "reference"); the
+        outputs agree to rounding (tests/test_deformable_attention.py)."""
+        if impl not in IMPLEMENTATIONS:
+            raise ValueError(f"unknown deformable-attention implementation {impl!r}; choose from {', '.join(IMPLEMENTATIONS)}")
+        for m in self.modules():
+            if isinstance(m, DeformableProjections):
+                m.attn_impl = impl
+
     def set_can_bus_stats(self, mean: torch.Tensor, std: torch.Tensor) -> None:
         """Per-entry mean and standard deviation [18] of the training set's can_bus (``can_bus_norm``)."""
         if not self.can_bus_norm:
@@ -210,7 +223,7 @@ class BEVEncoder(nn.Module):
         samples marked False are encoded without the previous BEV (BEVFormer drops it at a scene start).
         Returns the BEV [B, HW, C]."""
         B = feats.shape[0]
-        if prev_bev is not None and prev_valid is not None and not torch.jit.is_tracing():
+        if prev_bev is not None and prev_valid is not None and not exporting():
             if not bool(prev_valid.any()):
                 prev_bev, prev_valid = None, None
             elif bool(prev_valid.all()):
@@ -230,7 +243,7 @@ class BEVEncoder(nn.Module):
         """[B, 2] shift (x, y), in normalised BEV units, of the previous BEV's reference points (spec 4.2)."""
         x0, y0, _, x1, y1, _ = self.pc_range
         dx, dy = can_bus[:, 0], can_bus[:, 1]
-        d = torch.hypot(dx, dy)
+        d = (dx * dx + dy * dy).sqrt()  # (not torch.hypot: ONNX has no such op)
         theta = torch.deg2rad(torch.rad2deg(can_bus[:, 16]) - torch.rad2deg(torch.atan2(dy, dx)))
         grid_y, grid_x = (y1 - y0) / self.bev_h, (x1 - x0) / self.bev_w
         return torch.stack([d * torch.sin(theta) / grid_x / self.bev_w, d * torch.cos(theta) / grid_y / self.bev_h], -1)

@@ -1,9 +1,20 @@
-"""Multi-scale deformable attention (Deformable DETR / BEVFormer) in pure PyTorch, via ``grid_sample``.
+"""Multi-scale deformable attention (Deformable DETR / BEVFormer) in pure PyTorch.
 
-This is the reference formulation that mmcv's CUDA kernel computes: for every query, head, level and
-sampling point, bilinearly sample the value map at a normalised location (zero outside the map,
-``align_corners=False``), then sum the samples with the softmax-normalised attention weights.
-Nothing needs compiling; gradients flow to the values, the locations and the weights.
+For every query, head, level and sampling point, bilinearly sample the value map at a normalised location
+(zero outside the map, ``align_corners=False``), then sum the samples with the softmax-normalised attention
+weights: what mmcv's CUDA kernel computes. Nothing needs compiling; gradients flow to the values, the
+locations and the weights. Two formulations of the same sum:
+
+* ``ms_deform_attn_reference``: ``grid_sample`` per level, then the weighted sum (mmcv's PyTorch fallback,
+  ``multi_scale_deformable_attn_pytorch``). It materialises every sample [B*M, D, Q, L*P] before weighting.
+* ``ms_deform_attn_gather``: the four bilinear taps of every point become rows of the value table, which is
+  read channels-last ([B, S, M, D] viewed as rows of D channels, no copy), and their bilinear weights are
+  multiplied by the attention weights up front; one ``embedding_bag`` then gathers and sums the rows of
+  each (query, head) bag. The samples are never materialised, and its backward is a scatter of D-channel
+  rows plus one dot product per tap.
+
+``ms_deform_attn`` picks the gather path, except while exporting or tracing (ONNX has ``GridSample`` but no
+weighted ``EmbeddingBag``), where it uses the reference.
 """
 
 from __future__ import annotations
@@ -11,9 +22,11 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+IMPLEMENTATIONS = ("auto", "gather", "reference")
+
 
 def ms_deform_attn(value: torch.Tensor, spatial_shapes: list[tuple[int, int]], sampling_locations: torch.Tensor,
-                   attention_weights: torch.Tensor) -> torch.Tensor:
+                   attention_weights: torch.Tensor, impl: str = "auto") -> torch.Tensor:
     """Deformable attention core.
 
     :param value: [B, S, M, D] values of all levels, flattened row-major per level (S = sum H_l * W_l),
@@ -21,12 +34,29 @@ def ms_deform_attn(value: torch.Tensor, spatial_shapes: list[tuple[int, int]], s
     :param spatial_shapes: (H_l, W_l) of each of the L levels.
     :param sampling_locations: [B, Q, M, L, P, 2] (x, y) in [0, 1] of each level's map (outside = zeros).
     :param attention_weights: [B, Q, M, L, P], already normalised over (L, P).
+    :param impl: "auto" (gather, or the reference while exporting), "gather" or "reference".
     :return: [B, Q, M * D].
     """
+    if sum(h * w for h, w in spatial_shapes) != value.shape[1]:
+        raise ValueError(f"spatial_shapes {spatial_shapes} do not add up to the {value.shape[1]} value tokens")
+    if impl not in IMPLEMENTATIONS:
+        raise ValueError(f"unknown deformable-attention implementation {impl!r}; choose from {', '.join(IMPLEMENTATIONS)}")
+    if impl == "reference" or (impl == "auto" and exporting()):
+        return ms_deform_attn_reference(value, spatial_shapes, sampling_locations, attention_weights)
+    return ms_deform_attn_gather(value, spatial_shapes, sampling_locations, attention_weights)
+
+
+def exporting() -> bool:
+    """True while ``torch.onnx`` / ``torch.export`` / the JIT tracer record the graph: the code then takes
+    shape-static, export-friendly paths."""
+    return torch.onnx.is_in_onnx_export() or torch.jit.is_tracing() or torch.compiler.is_exporting()
+
+
+def ms_deform_attn_reference(value: torch.Tensor, spatial_shapes: list[tuple[int, int]],
+                             sampling_locations: torch.Tensor, attention_weights: torch.Tensor) -> torch.Tensor:
+    """The ``grid_sample`` formulation (shapes as :func:`ms_deform_attn`)."""
     B, S, M, D = value.shape
     _, Q, _, L, P, _ = sampling_locations.shape
-    if sum(h * w for h, w in spatial_shapes) != S:
-        raise ValueError(f"spatial_shapes {spatial_shapes} do not add up to the {S} value tokens")
     values = value.split([h * w for h, w in spatial_shapes], dim=1)
     grids = 2 * sampling_locations - 1  # grid_sample wants [-1, 1]
     samples = []
@@ -38,3 +68,60 @@ def ms_deform_attn(value: torch.Tensor, spatial_shapes: list[tuple[int, int]], s
     weights = attention_weights.transpose(1, 2).reshape(B * M, 1, Q, L * P)
     out = (sampled * weights).sum(-1)  # [B*M, D, Q]
     return out.view(B, M * D, Q).transpose(1, 2).contiguous()
+
+
+DENSE_LIMIT = 2**25  # B * M * Q * S entries up to which training builds the sampling matrix densely (128 MB fp32)
+
+
+def ms_deform_attn_gather(value: torch.Tensor, spatial_shapes: list[tuple[int, int]],
+                          sampling_locations: torch.Tensor, attention_weights: torch.Tensor) -> torch.Tensor:
+    """The gather formulation (shapes as :func:`ms_deform_attn`). Every point's 4 bilinear taps become (value
+    token, weight) pairs (:func:`bilinear_taps`); then either one weighted ``embedding_bag`` over the taps of
+    each (query, head), or, when gradients are needed and the maps are small (SCA's camera features, under
+    ``DENSE_LIMIT``), the taps scattered into a dense [B*M, Q, S] sampling matrix and one batched matmul:
+    ``embedding_bag``'s own backward is slower than the reference's, two matmuls and a gather are not."""
+    B, S, M, D = value.shape
+    Q = sampling_locations.shape[1]
+    tokens, weights = bilinear_taps(spatial_shapes, sampling_locations, attention_weights)  # [B, Q, M, T]
+    weights = weights.to(value.dtype)
+    needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (value, sampling_locations, attention_weights))
+    if needs_grad and B * M * Q * S <= DENSE_LIMIT:
+        A = value.new_zeros(B * M, Q, S).scatter_add_(2, tokens.transpose(1, 2).flatten(0, 1).long(),
+                                                      weights.transpose(1, 2).flatten(0, 1))  # [B*M, Q, S]
+        out = torch.bmm(A, value.permute(0, 2, 1, 3).reshape(B * M, S, D))  # [B*M, Q, D]
+        return out.view(B, M, Q, D).permute(0, 2, 1, 3).reshape(B, Q, M * D)
+    itype = torch.int32 if B * S * M < 2**31 else torch.int64
+    heads = torch.arange(M, device=value.device, dtype=itype).view(1, 1, M, 1)
+    batch = torch.arange(B, device=value.device, dtype=itype).view(B, 1, 1, 1) * S
+    rows = (batch + tokens.to(itype)) * M + heads  # row of (b, token, m) in the [B*S*M, D] view of the value
+    out = F.embedding_bag(rows.flatten(0, 2), value.reshape(B * S * M, D), per_sample_weights=weights.flatten(0, 2),
+                          mode="sum")
+    return out.view(B, Q, M * D)
+
+
+def bilinear_taps(spatial_shapes: list[tuple[int, int]], sampling_locations: torch.Tensor,
+                  attention_weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The value tokens [B, Q, M, T] (int32, in [0, S)) and weights [B, Q, M, T] of the T = L * P * 4 bilinear
+    taps of every point: weight = attention x bilinear x inside-the-map (zero padding, ``align_corners=False``).
+    Clamping and padding are worked out per axis on [B, Q, M, L, P] tensors; only the taps are 4x that size.
+    The weights carry the gradient to the locations (through the fractions) and to the attention weights."""
+    B, Q, M, L, P, _ = sampling_locations.shape
+    i32 = torch.int32
+    hw = torch.tensor(spatial_shapes, device=sampling_locations.device, dtype=i32)  # [L, 2] (H, W)
+    H, W = hw[:, 0].view(L, 1), hw[:, 1].view(L, 1)  # broadcast over [..., L, P]
+    starts = torch.cat([hw.new_zeros(1), (hw[:, 0] * hw[:, 1]).cumsum(0, dtype=i32)[:-1]]).view(L, 1)
+    x = sampling_locations[..., 0] * W.to(sampling_locations.dtype) - 0.5  # [B, Q, M, L, P] pixel coordinates
+    y = sampling_locations[..., 1] * H.to(sampling_locations.dtype) - 0.5
+    x0f, y0f = x.detach().floor(), y.detach().floor()
+    fx, fy = x - x0f, y - y0f
+    x0, y0 = x0f.to(i32), y0f.to(i32)
+    x1, y1 = x0 + 1, y0 + 1
+    wx0 = torch.where((x0 >= 0) & (x0 < W), 1 - fx, 0.0)
+    wx1 = torch.where((x1 >= 0) & (x1 < W), fx, 0.0)
+    ay0 = torch.where((y0 >= 0) & (y0 < H), (1 - fy) * attention_weights, 0.0)
+    ay1 = torch.where((y1 >= 0) & (y1 < H), fy * attention_weights, 0.0)
+    weights = torch.stack([ay0 * wx0, ay0 * wx1, ay1 * wx0, ay1 * wx1], -1)  # [B, Q, M, L, P, 4]
+    cx0, cx1 = x0.clamp(min=0).minimum(W - 1), x1.clamp(min=0).minimum(W - 1)
+    ry0, ry1 = starts + y0.clamp(min=0).minimum(H - 1) * W, starts + y1.clamp(min=0).minimum(H - 1) * W
+    tokens = torch.stack([ry0 + cx0, ry0 + cx1, ry1 + cx0, ry1 + cx1], -1)
+    return tokens.view(B, Q, M, L * P * 4), weights.view(B, Q, M, L * P * 4)
