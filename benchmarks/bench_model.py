@@ -20,8 +20,10 @@ import statistics
 import time
 from dataclasses import replace
 
+import numpy as np
 import torch
 
+from echop.data.infos import CAMERAS
 from echop.model.deformable_attention import ms_deform_attn_gather, ms_deform_attn_reference
 from echop.model.echop import PRESETS, EchoP
 
@@ -83,11 +85,31 @@ def kernel_timing(name: str, iters: int) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------- model
+def nuscenes_batch(cfg, B: int = 1, Q: int = 1) -> dict:
+    """``make_batch`` with the nuScenes camera rig (the synthetic world's copy of its calibration) at the
+    model's image size, so that spatial cross-attention sees as many (query, camera) pairs as on real data."""
+    from echop.data.dataset import lidar2img
+    from echop.synth.frames import LIDAR_CHANNEL, make_rig
+
+    W, H = cfg.image_size
+    rig = make_rig(W, H)
+    lidar_inv = np.linalg.inv(rig[LIDAR_CHANNEL].sensor_to_ego())
+    l2i = []
+    for cam in CAMERAS:
+        s2l = lidar_inv @ rig[cam].sensor_to_ego()
+        l2i.append(lidar2img({"sensor2lidar_rotation": s2l[:3, :3], "sensor2lidar_translation": s2l[:3, 3],
+                              "cam_intrinsic": rig[cam].intrinsic}, (1.0, 1.0)))
+    batch = make_batch(cfg, B=B, Q=Q)
+    batch["lidar2img"] = torch.tensor(np.stack(l2i), dtype=torch.float32).expand(B, Q, -1, -1, -1).clone()
+    batch["future_lidar2img"] = batch["lidar2img"][:, -1].clone()
+    return batch
+
+
 def fast_copy(preset: str, fast: bool) -> EchoP:
     torch.manual_seed(0)
     model = EchoP(PRESETS[preset]()).eval()
     if fast:
-        model.backbone.prepare_for_inference()
+        model.prepare_for_inference()
     else:
         model.encoder.set_attention_impl("reference")
     return model
@@ -95,7 +117,7 @@ def fast_copy(preset: str, fast: bool) -> EchoP:
 
 def stage_latency(preset: str, iters: int) -> dict:
     models = {"reference": fast_copy(preset, False), "fast": fast_copy(preset, True)}
-    batch = make_batch(models["fast"].cfg, B=1, Q=1)
+    batch = nuscenes_batch(models["fast"].cfg, B=1, Q=1)
     img, l2i, can = batch["img"][:, -1], batch["lidar2img"][:, -1], batch["can_bus"][:, -1]
     cmd = batch["ego_fut_cmd"].argmax(-1)
     modes = {"reference": torch.no_grad, "fast": torch.inference_mode}
@@ -131,7 +153,7 @@ def train_steps(preset: str, iters: int) -> dict:
             m.encoder.set_attention_impl(impl)
             models[cfc, impl] = m
             opts[cfc, impl] = torch.optim.AdamW([p for p in m.parameters() if p.requires_grad], lr=1e-4)
-    batch = make_batch(models[True, "gather"].cfg, B=1, Q=3)
+    batch = nuscenes_batch(models[True, "gather"].cfg, B=1, Q=3)
 
     def step(key):
         loss = models[key](batch)["losses"]["total"]

@@ -149,11 +149,11 @@ def check_onnx(onnx_path: str, checkpoint: str, infos_path: str, samples: int = 
 
 
 def run_export(args) -> int:
+    if args.check and args.format != "onnx":
+        raise ExportError("--check runs onnxruntime: it needs --format onnx")
     path = export(args.checkpoint, args.out, args.format, args.weights, args.opset)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
     if args.check:
-        if args.format != "onnx":
-            raise ExportError("--check runs onnxruntime: it needs --format onnx")
         report = check_onnx(str(path), args.checkpoint, args.check, args.check_samples, args.weights)
         print(json.dumps(report, indent=1))
     return 0

@@ -52,6 +52,10 @@ def _cases(train_infos: str, val_infos: str, out: str) -> dict[str, list[str]]:
         "ablate: unknown name": ["ablate", "--only", "nope", "--out", out],
         "ablate: bad config": ["ablate", "--out", out, f"train_infos={train_infos}", "model.dim=33"],
         "report: no results": ["report", "--run", out],
+        "export: no such checkpoint": ["export", "--checkpoint", f"{out}.pt", "--out", f"{out}/m.onnx"],
+        "export: an info file as checkpoint": ["export", "--checkpoint", val_infos, "--out", f"{out}/m.onnx"],
+        "export: --check without ONNX": ["export", "--checkpoint", f"{out}.pt", "--format", "torch-export",
+                                         "--check", val_infos, "--out", f"{out}/m.pt2"],
         "export-weights: not .safetensors": ["export-weights", "--checkpoint", f"{out}.pt", "--out", f"{out}/w.bin"],
     }
     return cases

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from echop.model.echop import REVERSED_COMMAND, EchoP, build, paper, tiny
@@ -64,6 +65,23 @@ def test_a_frame_without_prev_exists_is_encoded_without_the_previous_bev():
     torch.testing.assert_close(both[0:1], alone_with_history, atol=1e-5, rtol=0)
     torch.testing.assert_close(both[1:2], alone_current_only, atol=1e-5, rtol=0)
     assert (with_history - alone_current_only).abs().max() > 1e-3  # the history does change the plan
+
+
+def test_prepared_for_inference_plans_the_same_and_refuses_to_train():
+    torch.manual_seed(0)
+    model = build("tiny").eval()
+    for m in model.backbone.modules():  # non-trivial statistics, as a trained backbone has
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.normal_(0, 0.2), m.running_var.uniform_(0.5, 2.0), m.weight.data.uniform_(0.5, 1.5)
+    batch = make_batch(model.cfg, B=2, Q=3)
+    with torch.no_grad():
+        before = model(batch)["trajs"]
+        model.prepare_for_inference()
+        after = model(batch)["trajs"]
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
+    torch.testing.assert_close(after, before, atol=1e-4, rtol=0)
+    with pytest.raises(RuntimeError, match="prepared for inference"):
+        model.train()
 
 
 def test_overfits_one_batch():
@@ -251,11 +269,13 @@ def test_tsa_value_is_the_layer0_query_when_a_previous_bev_exists():
     with torch.no_grad():
         prev = torch.randn(1, 16, 16)
         enc(feats, l2i, can, (96, 160), prev_bev=prev)
-        torch.testing.assert_close(seen["value"][0], prev[0])
-        torch.testing.assert_close(seen["value"][1], first[0])
+        value = seen["value"][0]  # [queue frame, HW, C] of sample 0
+        torch.testing.assert_close(value[0], prev[0])
+        torch.testing.assert_close(value[1], first[0])
         enc(feats, l2i, can, (96, 160))
-        torch.testing.assert_close(seen["value"][1], seen["input"][0])
-        assert not torch.allclose(seen["value"][1], first[0])
+        value = seen["value"][0]
+        torch.testing.assert_close(value[1], seen["input"][0])
+        assert not torch.allclose(value[1], first[0])
 
 
 def test_the_echo_pass_plans_with_the_reversed_command_from_the_predicted_future():

@@ -12,7 +12,7 @@ import math
 import torch
 from torch import nn
 
-from .deformable_attention import IMPLEMENTATIONS, exporting, ms_deform_attn
+from .deformable_attention import IMPLEMENTATIONS, exporting, ms_deform_attn, ms_deform_attn_gather
 
 
 def _init_offsets(linear: nn.Linear, heads: int, groups: int, points: int) -> None:
@@ -113,6 +113,8 @@ class SpatialCrossAttention(DeformableProjections):
         N, Hf, Wf = feats.shape[1], feats.shape[3], feats.shape[4]
         M, P, Z = self.heads, self.points, self.num_z
         value = self.value_proj(feats.flatten(3).transpose(2, 3)).view(B * N, Hf * Wf, M, C // M)
+        if self.select_visible and self.attn_impl != "reference" and not exporting() and not torch.is_grad_enabled():
+            return query + self.dropout(self.output_proj(self.attend_pairs(query, value, (Hf, Wf), ref_cam, visible)))
         if self.select_visible and not exporting():  # gather only the queries each camera sees (BEVFormer's
             # rebatching; its size depends on the data, so an exported graph takes all queries, masked alike)
             counts = visible.sum(-1)  # [B, N]
@@ -129,9 +131,26 @@ class SpatialCrossAttention(DeformableProjections):
         loc = (r[:, :, :, None, None, None] + off).view(B * N, L, M, 1, P, 2)
         w = self.weights(q).view(B, N, L, M, 1, P).softmax(-1).view(B * N, L, M, 1, P)
         out = ms_deform_attn(value, [(Hf, Wf)], loc, w, self.attn_impl).view(B, N, L, C) * valid[..., None]
-        slots = query.new_zeros(B, N, HW, C).scatter_add(2, order[..., None].expand(B, N, L, C), out).sum(1)
+        cells = (torch.arange(B, device=query.device)[:, None, None] * HW + order).flatten()  # [B*N*L] of B*HW
+        slots = query.new_zeros(B * HW, C).index_add_(0, cells, out.flatten(0, 2)).view(B, HW, C)
         seen = visible.sum(1).clamp(min=1)[..., None]  # cameras that see each cell
         return query + self.dropout(self.output_proj(slots / seen))
+
+    def attend_pairs(self, query: torch.Tensor, value: torch.Tensor, hw: tuple[int, int], ref_cam: torch.Tensor,
+                     visible: torch.Tensor) -> torch.Tensor:
+        """Inference without padding: every visible (cell, camera) pair is one query of a single deformable
+        attention that reads its camera's map (``value_index``), where the rebatching above pads every
+        camera to the most any camera sees. value [B*N, Hf*Wf, M, D]; returns the camera average [B, HW, C]."""
+        B, HW, C = query.shape
+        N, M, P, Z = visible.shape[1], self.heads, self.points, self.num_z
+        b, n, cell = visible.nonzero(as_tuple=True)  # [K] pairs
+        q = query[b, cell]  # [K, C]
+        off = self.offsets(q).view(-1, M, 1, P // Z, Z, 2) / query.new_tensor([hw[1], hw[0]])
+        loc = (ref_cam[b, n, cell][:, None, None, None] + off).reshape(1, -1, M, 1, P, 2)
+        w = self.weights(q).view(1, -1, M, 1, P).softmax(-1)
+        out = ms_deform_attn_gather(value, [hw], loc, w, value_index=(b * N + n)[None])[0]  # [K, C]
+        slots = query.new_zeros(B * HW, C).index_add_(0, b * HW + cell, out).view(B, HW, C)
+        return slots / visible.sum(1).clamp(min=1)[..., None]
 
 
 class EncoderLayer(nn.Module):

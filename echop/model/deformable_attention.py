@@ -74,27 +74,31 @@ DENSE_LIMIT = 2**25  # B * M * Q * S entries up to which training builds the sam
 
 
 def ms_deform_attn_gather(value: torch.Tensor, spatial_shapes: list[tuple[int, int]],
-                          sampling_locations: torch.Tensor, attention_weights: torch.Tensor) -> torch.Tensor:
+                          sampling_locations: torch.Tensor, attention_weights: torch.Tensor,
+                          value_index: torch.Tensor | None = None) -> torch.Tensor:
     """The gather formulation (shapes as :func:`ms_deform_attn`). Every point's 4 bilinear taps become (value
     token, weight) pairs (:func:`bilinear_taps`); then either one weighted ``embedding_bag`` over the taps of
     each (query, head), or, when gradients are needed and the maps are small (SCA's camera features, under
     ``DENSE_LIMIT``), the taps scattered into a dense [B*M, Q, S] sampling matrix and one batched matmul:
-    ``embedding_bag``'s own backward is slower than the reference's, two matmuls and a gather are not."""
-    B, S, M, D = value.shape
-    Q = sampling_locations.shape[1]
+    ``embedding_bag``'s own backward is slower than the reference's, two matmuls and a gather are not.
+
+    ``value_index`` [B, Q] (int64, optional): the value map (an index into value's first dimension) each query
+    reads, instead of its own batch entry; spatial cross-attention passes its (query, camera) pairs this way."""
+    S, M, D = value.shape[1:]
+    B, Q = sampling_locations.shape[:2]
     tokens, weights = bilinear_taps(spatial_shapes, sampling_locations, attention_weights)  # [B, Q, M, T]
     weights = weights.to(value.dtype)
     needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (value, sampling_locations, attention_weights))
-    if needs_grad and B * M * Q * S <= DENSE_LIMIT:
+    if needs_grad and value_index is None and B * M * Q * S <= DENSE_LIMIT:
         A = value.new_zeros(B * M, Q, S).scatter_add_(2, tokens.transpose(1, 2).flatten(0, 1).long(),
                                                       weights.transpose(1, 2).flatten(0, 1))  # [B*M, Q, S]
         out = torch.bmm(A, value.permute(0, 2, 1, 3).reshape(B * M, S, D))  # [B*M, Q, D]
         return out.view(B, M, Q, D).permute(0, 2, 1, 3).reshape(B, Q, M * D)
-    itype = torch.int32 if B * S * M < 2**31 else torch.int64
+    itype = torch.int32 if value.numel() // D < 2**31 else torch.int64
     heads = torch.arange(M, device=value.device, dtype=itype).view(1, 1, M, 1)
-    batch = torch.arange(B, device=value.device, dtype=itype).view(B, 1, 1, 1) * S
-    rows = (batch + tokens.to(itype)) * M + heads  # row of (b, token, m) in the [B*S*M, D] view of the value
-    out = F.embedding_bag(rows.flatten(0, 2), value.reshape(B * S * M, D), per_sample_weights=weights.flatten(0, 2),
+    maps = torch.arange(B, device=value.device).view(B, 1) if value_index is None else value_index  # [B, 1 or Q]
+    rows = (maps.to(itype)[..., None, None] * S + tokens.to(itype)) * M + heads  # row of (map, token, m) in value
+    out = F.embedding_bag(rows.flatten(0, 2), value.reshape(-1, D), per_sample_weights=weights.flatten(0, 2),
                           mode="sum")
     return out.view(B, Q, M * D)
 
@@ -106,12 +110,19 @@ def bilinear_taps(spatial_shapes: list[tuple[int, int]], sampling_locations: tor
     Clamping and padding are worked out per axis on [B, Q, M, L, P] tensors; only the taps are 4x that size.
     The weights carry the gradient to the locations (through the fractions) and to the attention weights."""
     B, Q, M, L, P, _ = sampling_locations.shape
-    i32 = torch.int32
-    hw = torch.tensor(spatial_shapes, device=sampling_locations.device, dtype=i32)  # [L, 2] (H, W)
-    H, W = hw[:, 0].view(L, 1), hw[:, 1].view(L, 1)  # broadcast over [..., L, P]
-    starts = torch.cat([hw.new_zeros(1), (hw[:, 0] * hw[:, 1]).cumsum(0, dtype=i32)[:-1]]).view(L, 1)
-    x = sampling_locations[..., 0] * W.to(sampling_locations.dtype) - 0.5  # [B, Q, M, L, P] pixel coordinates
-    y = sampling_locations[..., 1] * H.to(sampling_locations.dtype) - 0.5
+    dev, i32 = sampling_locations.device, torch.int32
+    if len(set(spatial_shapes)) == 1:  # one map size (TSA's queue, SCA's cameras): Python scalars, cheaper ops
+        (H, W), Hmax, Wmax = spatial_shapes[0], spatial_shapes[0][0] - 1, spatial_shapes[0][1] - 1
+        starts = torch.arange(L, device=dev, dtype=i32).view(L, 1) * (H * W) if L > 1 else 0
+        Hf = Wf = None
+    else:  # per level, broadcast over [..., L, P]
+        hw = torch.tensor(spatial_shapes, device=dev, dtype=i32)  # [L, 2] (H, W)
+        H, W = hw[:, 0].view(L, 1), hw[:, 1].view(L, 1)
+        Hmax, Wmax = H - 1, W - 1
+        starts = torch.cat([hw.new_zeros(1), (hw[:, 0] * hw[:, 1]).cumsum(0, dtype=i32)[:-1]]).view(L, 1)
+        Hf, Wf = H.to(sampling_locations.dtype), W.to(sampling_locations.dtype)
+    x = sampling_locations[..., 0] * (W if Wf is None else Wf) - 0.5  # [B, Q, M, L, P] pixel coordinates
+    y = sampling_locations[..., 1] * (H if Hf is None else Hf) - 0.5
     x0f, y0f = x.detach().floor(), y.detach().floor()
     fx, fy = x - x0f, y - y0f
     x0, y0 = x0f.to(i32), y0f.to(i32)
@@ -121,7 +132,8 @@ def bilinear_taps(spatial_shapes: list[tuple[int, int]], sampling_locations: tor
     ay0 = torch.where((y0 >= 0) & (y0 < H), (1 - fy) * attention_weights, 0.0)
     ay1 = torch.where((y1 >= 0) & (y1 < H), fy * attention_weights, 0.0)
     weights = torch.stack([ay0 * wx0, ay0 * wx1, ay1 * wx0, ay1 * wx1], -1)  # [B, Q, M, L, P, 4]
-    cx0, cx1 = x0.clamp(min=0).minimum(W - 1), x1.clamp(min=0).minimum(W - 1)
-    ry0, ry1 = starts + y0.clamp(min=0).minimum(H - 1) * W, starts + y1.clamp(min=0).minimum(H - 1) * W
+    zero = 0 if Hf is None else torch.zeros((), device=dev, dtype=i32)
+    cx0, cx1 = x0.clamp(zero, Wmax), x1.clamp(zero, Wmax)
+    ry0, ry1 = starts + y0.clamp(zero, Hmax) * W, starts + y1.clamp(zero, Hmax) * W
     tokens = torch.stack([ry0 + cx0, ry0 + cx1, ry1 + cx0, ry1 + cx1], -1)
     return tokens.view(B, Q, M, L * P * 4), weights.view(B, Q, M, L * P * 4)

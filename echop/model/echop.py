@@ -199,6 +199,14 @@ class EchoP(nn.Module):
         cur = (self.echo_world or self.world)(echo_s, select_command(echo_trajs, rev), original=fut)
         return ((cur - bev) ** 2).mean(dim=(1, 2))
 
+    def prepare_for_inference(self) -> EchoP:
+        """Inference only, in place: BatchNorm folded into the backbone's convolutions, channels-last
+        activations (``Backbone.prepare_for_inference``); plans equal the trained model's to float rounding.
+        Deformable attention picks its fast path by itself."""
+        self.eval()
+        self.backbone.prepare_for_inference()
+        return self
+
     def parameter_counts(self) -> dict[str, int]:
         training_only = sum(p.numel() for name in self.TRAINING_ONLY if getattr(self, name) is not None
                             for p in getattr(self, name).parameters())
