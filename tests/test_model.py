@@ -340,3 +340,19 @@ def test_tsa_shift_brings_the_previous_bev_onto_the_same_world_cell():
             can[0, 0], can[0, 1] = d * math.cos(yaw + direction), d * math.sin(yaw + direction)
             can[0, 16] = yaw
             torch.testing.assert_close(enc.ego_shift(can)[0], torch.tensor(expected), atol=1e-5, rtol=0)
+
+
+def test_the_gpu_benchmark_runs_on_a_cpu_only_machine(capsys):
+    """Without CUDA it says what it skipped and runs its code at the tiny preset on the CPU."""
+    import json
+
+    from benchmarks import bench_gpu
+
+    if torch.cuda.is_available():
+        pytest.skip("a CUDA machine runs the real benchmark")
+    result = bench_gpu.main(["--iters", "1"])
+    assert json.loads(capsys.readouterr().out) == result and not result["cuda"] and "no CUDA" in result["skipped"]
+    smoke = result["cpu_smoke"]
+    assert set(smoke["inference"]) == {"fp32_gather", "fp32_reference", "bf16_gather", "bf16_reference"}
+    assert all(v["ms_per_iter"] > 0 for v in smoke["inference"].values())
+    assert smoke["train_step"]["fp32_cfc_on_over_off"] > 0 and smoke["train_step"]["bf16_cfc_on"]["ms_per_iter"] > 0

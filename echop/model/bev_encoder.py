@@ -132,7 +132,7 @@ class SpatialCrossAttention(DeformableProjections):
         w = self.weights(q).view(B, N, L, M, 1, P).softmax(-1).view(B * N, L, M, 1, P)
         out = ms_deform_attn(value, [(Hf, Wf)], loc, w, self.attn_impl).view(B, N, L, C) * valid[..., None]
         cells = (torch.arange(B, device=query.device)[:, None, None] * HW + order).flatten()  # [B*N*L] of B*HW
-        slots = query.new_zeros(B * HW, C).index_add_(0, cells, out.flatten(0, 2)).view(B, HW, C)
+        slots = out.new_zeros(B * HW, C).index_add_(0, cells, out.flatten(0, 2)).view(B, HW, C)
         seen = visible.sum(1).clamp(min=1)[..., None]  # cameras that see each cell
         return query + self.dropout(self.output_proj(slots / seen))
 
@@ -149,7 +149,7 @@ class SpatialCrossAttention(DeformableProjections):
         loc = (ref_cam[b, n, cell][:, None, None, None] + off).reshape(1, -1, M, 1, P, 2)
         w = self.weights(q).view(1, -1, M, 1, P).softmax(-1)
         out = ms_deform_attn_gather(value, [hw], loc, w, value_index=(b * N + n)[None])[0]  # [K, C]
-        slots = query.new_zeros(B * HW, C).index_add_(0, b * HW + cell, out).view(B, HW, C)
+        slots = out.new_zeros(B * HW, C).index_add_(0, b * HW + cell, out).view(B, HW, C)
         return slots / visible.sum(1).clamp(min=1)[..., None]
 
 
