@@ -5,7 +5,7 @@ variants measured in this run, interleaved so that drifts of the machine affect 
 
 1. Deformable attention alone at the paper's TSA and SCA shapes: the grid_sample reference against the gather
    path, forward and forward + backward, with their max abs differences.
-2. Eval forward per stage (backbone, BEV encoder, head) for each preset: "reference" (grid_sample attention,
+2. Eval forward per stage (backbone, BEV encoder without and with a previous BEV, head) for each preset: "reference" (grid_sample attention,
    BatchNorm as trained, no_grad) against "fast" (gather attention, BatchNorm folded, channels-last,
    inference_mode).
 3. Training step (forward + backward + AdamW) with cfc on and off, each with both attention paths; training
@@ -76,8 +76,9 @@ def kernel_timing(name: str, iters: int) -> dict:
 
     both = interleaved({k: (lambda f=f: fwd_bwd(f)) for k, f in impls.items()}, iters)
     a, b = fwd_bwd(impls["gather"]), fwd_bwd(impls["reference"])
-    diffs = {k: float((x - y).abs().max()) for k, x, y in zip(("out", "grad_value", "grad_loc", "grad_weights"), a, b)}
-    scale = {k: float(y.abs().max()) for k, y in zip(("out", "grad_value", "grad_loc", "grad_weights"), b)}
+    names = ("out", "grad_value", "grad_loc", "grad_weights")
+    diffs = {k: float((x - y).detach().abs().max()) for k, x, y in zip(names, a, b)}
+    scale = {k: float(y.detach().abs().max()) for k, y in zip(names, b)}
     return {"shapes": {k: v for k, v in KERNEL_SHAPES[name].items() if k != "spread"},
             "forward_s": {k: round(v, 4) for k, v in fwd.items()}, "forward_speedup": round(fwd["reference"] / fwd["gather"], 2),
             "fwd_bwd_s": {k: round(v, 4) for k, v in both.items()}, "fwd_bwd_speedup": round(both["reference"] / both["gather"], 2),
@@ -129,6 +130,7 @@ def stage_latency(preset: str, iters: int) -> dict:
     stages = {
         "backbone_s": lambda m: m.backbone(img),
         "bev_encoder_s": lambda m: m.encoder(feats, l2i, can, img.shape[-2:], None),
+        "bev_encoder_with_prev_bev_s": lambda m: m.encoder(feats, l2i, can, img.shape[-2:], bev),
         "head_s": lambda m: m.plan(bev, cmd, m.waypoints),
         "forward_s": lambda m: m(batch),
     }
@@ -138,7 +140,7 @@ def stage_latency(preset: str, iters: int) -> dict:
                 fn(models[k])
         t = interleaved({k: (lambda k=k: run(k)) for k in models}, iters)
         out[stage] = {k: round(v, 4) for k, v in t.items()} | {"speedup": round(t["reference"] / t["fast"], 2)}
-    out["max_abs_traj_diff_m"] = float((plans["reference"] - plans["fast"]).abs().max())
+    out["max_abs_traj_diff_m"] = float((plans["reference"] - plans["fast"]).abs().max())  # one frame, no history
     return out
 
 
@@ -185,7 +187,7 @@ def main() -> None:
         print(json.dumps({preset: out["eval_forward"][preset]}), flush=True)
         if preset == "paper" and args.skip_train_paper:
             continue
-        out["train_step"][preset] = train_steps(preset, args.iters)
+        out["train_step"][preset] = train_steps(preset, args.iters if preset == "paper" else max(args.iters, 12))
         print(json.dumps({preset: out["train_step"][preset]}), flush=True)
     print(json.dumps(out, indent=1))
 

@@ -71,13 +71,13 @@ SHORT_BUDGET = {
                        "statistics), so each mode starts at its command's mean; without it the demo's right-turn "
                        "plans end at +1.6 m instead of +4.7 m (GT +6.0 m)",
     "model.can_bus_norm": "can_bus is standardised before can_bus_mlp; it helped at 32 channels, but at 128 the demo "
-                          "scores 1.16 m without it against 1.29 m with it (one seed): on only because the demo and "
-                          "the study were run with it",
+                          "scored 1.16 m without it against 1.29 m with it (one seed, before the prev_exists and future "
+                          "can_bus fixes): on only because the demo and the study were run with it",
     "model.world_model_grad": "the BEV losses train the world model and, through the echo pass, the scene modules, but "
                               "send no gradient into the encoder and the plan; at full strength they give the trunk "
                               "~130x L_traj's gradient at initialisation and collapsed the BEV at 32 channels",
     "data.wrap_yaw_delta": "the can_bus yaw delta is wrapped into [-180, 180) deg; as released it jumps by 360 deg "
-                           "when the heading crosses 0 (on the demo: 1.29 m wrapped, 1.32 m not)",
+                           "when the heading crosses 0 (on the demo, before the history fixes: 1.29 m wrapped, 1.32 m not)",
 }
 
 

@@ -272,10 +272,10 @@ def test_tsa_value_is_the_layer0_query_when_a_previous_bev_exists():
         value = seen["value"][0]  # [queue frame, HW, C] of sample 0
         torch.testing.assert_close(value[0], prev[0])
         torch.testing.assert_close(value[1], first[0])
-        enc(feats, l2i, can, (96, 160))
-        value = seen["value"][0]
-        torch.testing.assert_close(value[1], seen["input"][0])
-        assert not torch.allclose(value[1], first[0])
+        enc(feats, l2i, can, (96, 160))  # no previous BEV: both frames are the layer's input, projected once
+        value = seen["value"][0]  # [HW, C]
+        torch.testing.assert_close(value, seen["input"][0])
+        assert not torch.allclose(value, first[0])
 
 
 def test_the_echo_pass_plans_with_the_reversed_command_from_the_predicted_future():

@@ -85,7 +85,10 @@ class TemporalSelfAttention(DeformableProjections):
         off, w = self.sampling(q)
         # The two queue frames are the two "levels" of one deformable attention, each point weighted by half:
         # the sum over levels is BEVFormer's mean over the queue.
-        value = self.value_proj(torch.stack([prev, current], 1)).view(B, 2 * HW, M, C // M)  # [B, 2HW, M, D]
+        if prev_bev is None:  # both frames are the query: project it once
+            value = self.value_proj(query)[:, None].expand(B, 2, HW, C).reshape(B, 2 * HW, M, C // M)  # [B, 2HW, M, D]
+        else:
+            value = self.value_proj(torch.stack([prev, current], 1)).view(B, 2 * HW, M, C // M)
         H, W = shape
         if self.shift_both:  # BEVFormer/SSR as released: both halves, even without a previous BEV (spec 12)
             refs = (ref + shift[:, None])[:, None].expand(B, 2, HW, 2)
