@@ -356,3 +356,35 @@ def test_the_gpu_benchmark_runs_on_a_cpu_only_machine(capsys):
     assert set(smoke["inference"]) == {"fp32_gather", "fp32_reference", "bf16_gather", "bf16_reference"}
     assert all(v["ms_per_iter"] > 0 for v in smoke["inference"].values())
     assert smoke["train_step"]["fp32_cfc_on_over_off"] > 0 and smoke["train_step"]["bf16_cfc_on"]["ms_per_iter"] > 0
+
+
+def test_the_encoders_fast_paths_match_the_reference(monkeypatch):
+    """Inference (visible pairs, embedding_bag), training (padded rebatching, dense sampling matrix) and the
+    export path (all queries, grid_sample) give the reference's BEV (grid_sample, padded) with the nuScenes rig,
+    whose cameras see different numbers of cells, with and without a previous BEV."""
+    from benchmarks.bench_model import nuscenes_batch
+
+    torch.manual_seed(0)
+    model = build("tiny").eval()
+    enc = model.encoder
+    batch = nuscenes_batch(model.cfg, B=2)
+    img, l2i, can = batch["img"][:, -1], batch["lidar2img"][:, -1], torch.randn(2, 18)
+    counts = enc.pillars_in_cameras(l2i, img.shape[-2:])[1].sum(-1)[0]
+    assert counts.min() < 0.6 * counts.max()  # cameras see different numbers of cells: padding matters
+    feats = model.backbone(img).detach()
+    prev = torch.randn(2, 256, 128)
+    for p in (None, prev):
+        enc.set_attention_impl("reference")
+        with torch.no_grad():
+            ref = enc(feats, l2i, can, img.shape[-2:], p)
+        enc.set_attention_impl("auto")
+        with torch.no_grad():
+            fast = enc(feats, l2i, can, img.shape[-2:], p)
+        with torch.enable_grad():
+            train_path = enc(feats.requires_grad_(True), l2i, can, img.shape[-2:], p).detach()
+        with torch.no_grad(), monkeypatch.context() as patch:  # what an export trace runs: static shapes
+            patch.setattr("echop.model.bev_encoder.exporting", lambda: True)
+            patch.setattr("echop.model.deformable_attention.exporting", lambda: True)
+            exported = enc(feats.detach(), l2i, can, img.shape[-2:], p)
+        for name, out in (("inference", fast), ("training", train_path), ("trace", exported)):
+            torch.testing.assert_close(out, ref, atol=1e-5, rtol=0, msg=name)
