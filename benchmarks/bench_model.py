@@ -106,7 +106,8 @@ def nuscenes_batch(cfg, B: int = 1, Q: int = 1) -> dict:
     return batch
 
 
-def fast_copy(preset: str, fast: bool) -> EchoP:
+def variant(preset: str, fast: bool) -> EchoP:
+    """The preset's model (seed 0) as echop now runs it at inference (``fast``) or as before (the reference)."""
     torch.manual_seed(0)
     model = EchoP(PRESETS[preset]()).eval()
     if fast:
@@ -117,7 +118,7 @@ def fast_copy(preset: str, fast: bool) -> EchoP:
 
 
 def stage_latency(preset: str, iters: int) -> dict:
-    models = {"reference": fast_copy(preset, False), "fast": fast_copy(preset, True)}
+    models = {"reference": variant(preset, False), "fast": variant(preset, True)}
     batch = nuscenes_batch(models["fast"].cfg, B=1, Q=1)
     img, l2i, can = batch["img"][:, -1], batch["lidar2img"][:, -1], batch["can_bus"][:, -1]
     cmd = batch["ego_fut_cmd"].argmax(-1)

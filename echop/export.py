@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 from .checkpoint import load_model
+from .config import TrainConfig
 from .errors import InputError
 from .model.echop import EchoP
 from .model.planner import select_command
@@ -72,19 +73,20 @@ def example_inputs(model: EchoP) -> tuple[torch.Tensor, ...]:
             torch.tensor([2]))
 
 
-def load_for_export(checkpoint: str, weights: str = "ema") -> EchoP:
-    model, _ = load_model(checkpoint, weights)
+def load_for_export(checkpoint: str, weights: str = "ema") -> tuple[EchoP, TrainConfig]:
+    """The camera model of ``checkpoint``, prepared for inference, and its training config."""
+    model, cfg = load_model(checkpoint, weights)
     if not isinstance(model, EchoP):
         raise ExportError(f"{checkpoint} holds a {type(model).__name__}, not a camera model (EchoP/SSR): only those "
                           f"are exported")
-    return model.eval()
+    return model, cfg
 
 
 def export(checkpoint: str, out: str, fmt: str = "onnx", weights: str = "ema", opset: int = 18) -> Path:
     """Write the inference step of ``checkpoint`` to ``out`` (``.onnx`` or ``.pt2``); returns the path."""
     if fmt not in FORMATS:
         raise ExportError(f"unknown --format {fmt!r}; choose from {', '.join(FORMATS)}")
-    model = load_for_export(checkpoint, weights)
+    model, _ = load_for_export(checkpoint, weights)
     step, args = InferenceStep(model).eval(), example_inputs(model)
     path = Path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -112,12 +114,11 @@ def check_onnx(onnx_path: str, checkpoint: str, infos_path: str, samples: int = 
     from .data.dataset import PlanningDataset, collate
     from .data.infos import load_infos
 
-    model = load_for_export(checkpoint, weights)
+    model, cfg = load_for_export(checkpoint, weights)
     step = InferenceStep(model).eval()
     infos, _ = load_infos(infos_path)
     if not infos:
         raise ExportError(f"{infos_path} holds no samples to check the export on")
-    _, cfg = load_model(checkpoint, weights)
     ds = PlanningDataset(infos, cfg.data, train=False, seed=cfg.seed, indices=list(range(min(samples, len(infos)))))
     opts = ort.SessionOptions()
     opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1

@@ -34,7 +34,7 @@ def test_onnx_matches_pytorch_on_real_samples_with_and_without_a_previous_bev(ch
     from echop.data.dataset import PlanningDataset, collate
     from echop.data.infos import load_infos
 
-    model = load_for_export(checkpoint)
+    model, _ = load_for_export(checkpoint)
     val, _ = load_infos(infos[2]["val"])
     ds = PlanningDataset(val, load("tiny").data, train=False, indices=[1])
     batch = collate([ds[0]])
@@ -55,7 +55,7 @@ def test_onnx_matches_pytorch_on_real_samples_with_and_without_a_previous_bev(ch
 def test_torch_export_program_matches_eager(checkpoint, tmp_path):
     path = export(checkpoint, str(tmp_path / "echop.pt2"), "torch-export")
     program = torch.export.load(str(path))
-    model = load_for_export(checkpoint)
+    model, _ = load_for_export(checkpoint)
     from echop.export import example_inputs
 
     args = example_inputs(model)
