@@ -5,9 +5,10 @@ variants measured in this run, interleaved so that drifts of the machine affect 
 
 1. Deformable attention alone at the paper's TSA and SCA shapes: the grid_sample reference against the gather
    path, forward and forward + backward, with their max abs differences.
-2. Eval forward per stage (backbone, BEV encoder without and with a previous BEV, head) for each preset: "reference" (grid_sample attention,
-   BatchNorm as trained, no_grad) against "fast" (gather attention, BatchNorm folded, channels-last,
-   inference_mode).
+2. Eval forward per stage (backbone, BEV encoder without and with a previous BEV, head) for each preset:
+   "reference" (grid_sample attention, BatchNorm as trained), "fast" (gather attention, BatchNorm folded,
+   channels-last) and "compiled" (fast, then the backbone and encoder through torch.compile with frozen
+   weights; its compile time is in warm_up_s), all under inference_mode.
 3. Training step (forward + backward + AdamW) with cfc on and off, each with both attention paths; training
    samples/s at the tiny preset.
 """
@@ -106,28 +107,36 @@ def nuscenes_batch(cfg, B: int = 1, Q: int = 1) -> dict:
     return batch
 
 
-def variant(preset: str, fast: bool) -> EchoP:
-    """The preset's model (seed 0) as echop now runs it at inference (``fast``) or as before (the reference)."""
+VARIANTS = ("reference", "fast", "compiled")
+
+
+def variant(preset: str, name: str) -> EchoP:
+    """The preset's model (seed 0): "reference" as echop ran it before (grid_sample attention, BatchNorm as
+    trained), "fast" as ``load_model`` prepares it for inference, "compiled" also ``torch.compile``d
+    (``EchoP.prepare_for_inference(compile=True)``)."""
     torch.manual_seed(0)
     model = EchoP(PRESETS[preset]()).eval()
-    if fast:
-        model.prepare_for_inference()
-    else:
+    if name == "reference":
         model.encoder.set_attention_impl("reference")
+    else:
+        model.prepare_for_inference(compile=name == "compiled")
     return model
 
 
-def stage_latency(preset: str, iters: int) -> dict:
-    models = {"reference": variant(preset, False), "fast": variant(preset, True)}
-    batch = nuscenes_batch(models["fast"].cfg, B=1, Q=1)
+def stage_latency(preset: str, iters: int, variants: tuple[str, ...] = VARIANTS) -> dict:
+    models = {k: variant(preset, k) for k in variants}
+    batch = nuscenes_batch(models["reference"].cfg, B=1, Q=1)
     img, l2i, can = batch["img"][:, -1], batch["lidar2img"][:, -1], batch["can_bus"][:, -1]
     cmd = batch["ego_fut_cmd"].argmax(-1)
-    modes = {"reference": torch.no_grad, "fast": torch.inference_mode}
     out = {}
-    with torch.no_grad():
-        feats = models["fast"].backbone(img)
-        bev = models["fast"].encoder(feats, l2i, can, img.shape[-2:], None)
-        plans = {k: m(batch)["traj"] for k, m in models.items()}
+    t0 = time.perf_counter()
+    with torch.inference_mode():
+        feats = models["reference"].backbone(img)
+        bev = models["reference"].encoder(feats, l2i, can, img.shape[-2:], None)
+        plans = {k: m(batch)["traj"] for k, m in models.items()}  # also the first (compiling) call of each graph
+        for m in models.values():
+            m.encoder(feats, l2i, can, img.shape[-2:], bev)
+    out["warm_up_s"] = round(time.perf_counter() - t0, 1)
     stages = {
         "backbone_s": lambda m: m.backbone(img),
         "bev_encoder_s": lambda m: m.encoder(feats, l2i, can, img.shape[-2:], None),
@@ -137,11 +146,13 @@ def stage_latency(preset: str, iters: int) -> dict:
     }
     for stage, fn in stages.items():
         def run(k):
-            with modes[k]():
+            with torch.inference_mode():
                 fn(models[k])
         t = interleaved({k: (lambda k=k: run(k)) for k in models}, iters)
-        out[stage] = {k: round(v, 4) for k, v in t.items()} | {"speedup": round(t["reference"] / t["fast"], 2)}
-    out["max_abs_traj_diff_m"] = float((plans["reference"] - plans["fast"]).abs().max())  # one frame, no history
+        out[stage] = {k: round(v, 4) for k, v in t.items()} | {
+            f"speedup_{k}": round(t["reference"] / t[k], 2) for k in models if k != "reference"}
+    # one frame, no history
+    out["max_abs_traj_diff_m"] = {k: float((plans["reference"] - p).abs().max()) for k, p in plans.items() if k != "reference"}
     return out
 
 

@@ -134,11 +134,12 @@ def _load_weights_file(path: Path) -> tuple[dict, dict]:
     return tensors, json.loads(meta["config"])
 
 
-def load_model(checkpoint: str | Path, weights: str = "ema", inference: bool = True) -> tuple[nn.Module, TrainConfig]:
+def load_model(checkpoint: str | Path, weights: str = "ema", inference: bool = True,
+               compile: bool = False) -> tuple[nn.Module, TrainConfig]:
     """A model in eval mode and its config, from a training checkpoint (its EMA ``"ema"`` or raw ``"raw"``
     weights) or from a ``.safetensors`` weights file (the weights it holds; ``weights`` is ignored).
     ``inference``: prepared for inference only (a camera model's BatchNorm folded, channels-last backbone;
-    ``EchoP.prepare_for_inference``); False keeps it as trained."""
+    ``EchoP.prepare_for_inference``, which also compiles it with ``compile``); False keeps it as trained."""
     path = Path(checkpoint)
     if path.suffix == WEIGHTS_SUFFIX:
         if not path.is_file():
@@ -155,5 +156,5 @@ def load_model(checkpoint: str | Path, weights: str = "ema", inference: bool = T
         raise CheckpointError(f"{path} does not match the model its config describes ({str(e).splitlines()[0]})") from None
     model.eval()
     if inference and hasattr(model, "prepare_for_inference"):
-        model.prepare_for_inference()
+        model.prepare_for_inference(compile=compile)
     return model, cfg

@@ -103,7 +103,7 @@ def _train(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     from .evaluate import evaluate
 
-    evaluate(args.checkpoint, args.infos, args.out, args.weights, args.max_samples, args.subset)
+    evaluate(args.checkpoint, args.infos, args.out, args.weights, args.max_samples, args.subset, compile=args.compile)
     return 0
 
 
@@ -259,6 +259,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-samples", type=int, default=0)
     p.add_argument("--subset", type=int, default=0, help="score N samples spread evenly over the infos, the ones "
                    "`echop train subset=N` trains on (an overfitting check: pass the training infos)")
+    p.add_argument("--compile", action="store_true", help="torch.compile the backbone and BEV encoder with frozen "
+                   "weights: faster per frame after a one-off compile of minutes (benchmarks.bench_model measures it)")
     p.set_defaults(func=_eval)
 
     p = sub.add_parser("export-weights", help="a checkpoint's weights as .safetensors (no pickle), the config inside; "

@@ -90,12 +90,12 @@ def bev_spread(total: torch.Tensor, total_sq: torch.Tensor, n: int) -> float:
 
 
 def evaluate(checkpoint: str, infos_path: str | None, out_dir: str, weights: str = "ema", max_samples: int = 0,
-             subset: int = 0, log=print) -> dict:
+             subset: int = 0, log=print, compile: bool = False) -> dict:
     """Score ``checkpoint`` on the infos (the first ``max_samples``; of those, ``subset`` samples spread
-    evenly, as ``echop train subset=N`` picks them)."""
+    evenly, as ``echop train subset=N`` picks them). ``compile``: see ``EchoP.prepare_for_inference``."""
     if max_samples < 0 or subset < 0:
         raise InputError(f"--max-samples and --subset count samples (0: all); got {max_samples} and {subset}")
-    model, cfg = load_model(checkpoint, weights)
+    model, cfg = load_model(checkpoint, weights, compile=compile)
     infos_path = infos_path or cfg.val_infos
     if not infos_path:
         raise InputError(f"{checkpoint} names no val_infos: pass --infos")

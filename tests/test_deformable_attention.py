@@ -91,9 +91,7 @@ def test_gather_matches_the_reference_in_float32(name, shapes, M, P, B, spread):
         out = fn(value, shapes, loc, weights)
         results[impl] = (out, *torch.autograd.grad(out, (value, loc, weights), grad))
     (o1, v1, l1, w1), (o2, v2, l2, w2) = results["gather"], results["reference"]
-    with torch.no_grad():  # inference takes embedding_bag where training may take the dense matmul
-        o3 = ms_deform_attn_gather(value, shapes, loc, weights)
-    for a, b in ((o1, o2), (o3, o2), (v1, v2)):
+    for a, b in ((o1, o2), (v1, v2)):
         assert (a - b).abs().max() <= 1e-5, name
     for a, b in ((l1, l2), (w1, w2)):
         assert (a - b).abs().max() <= 1e-5 * b.abs().max(), name

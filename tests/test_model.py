@@ -84,6 +84,22 @@ def test_prepared_for_inference_plans_the_same_and_refuses_to_train():
         model.train()
 
 
+def test_compiled_for_inference_plans_the_same_with_and_without_history():
+    """prepare_for_inference(compile=True): the backbone and encoder compiled with frozen weights plan as the
+    eager model, for a batch whose samples have a history and one that has none (three compiled graphs)."""
+    torch.manual_seed(0)
+    model = build("tiny").eval()
+    batch = make_batch(model.cfg, B=2, Q=3)
+    batch["prev_exists"] = torch.tensor([[False, True, True], [False, False, False]])
+    with torch.no_grad():
+        before = model(batch)["trajs"]
+        model.prepare_for_inference(compile=True)
+        after = model(batch)["trajs"]
+    assert model.encoder._compiled_call_impl is not None and model.backbone._compiled_call_impl is not None
+    torch.testing.assert_close(after, before, atol=1e-4, rtol=0)
+    assert (before[0] - before[1]).abs().max() > 1e-3  # the two samples differ: the comparison is not vacuous
+
+
 def test_overfits_one_batch():
     torch.manual_seed(0)
     model = build("tiny", cfc=False).train()
@@ -359,7 +375,7 @@ def test_the_gpu_benchmark_runs_on_a_cpu_only_machine(capsys):
 
 
 def test_the_encoders_fast_paths_match_the_reference(monkeypatch):
-    """Inference (visible pairs, embedding_bag), training (padded rebatching, dense sampling matrix) and the
+    """Inference (visible pairs), training (padded rebatching, TapSum's backward) and the
     export path (all queries, grid_sample) give the reference's BEV (grid_sample, padded) with the nuScenes rig,
     whose cameras see different numbers of cells, with and without a previous BEV."""
     from benchmarks.bench_model import nuscenes_batch

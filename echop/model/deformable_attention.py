@@ -10,8 +10,8 @@ locations and the weights. Two formulations of the same sum:
 * ``ms_deform_attn_gather``: the four bilinear taps of every point become rows of the value table, which is
   read channels-last ([B, S, M, D] viewed as rows of D channels, no copy), and their bilinear weights are
   multiplied by the attention weights up front; one ``embedding_bag`` then gathers and sums the rows of
-  each (query, head) bag. The samples are never materialised, and its backward is a scatter of D-channel
-  rows plus one dot product per tap.
+  each (query, head) bag. The samples are never materialised; the backward sums grad_out's rows per value
+  row through the taps sorted by row, and takes one dot product per tap.
 
 ``ms_deform_attn`` picks the gather path, except while exporting or tracing (ONNX has ``GridSample`` but no
 weighted ``EmbeddingBag``), where it uses the reference.
@@ -70,37 +70,59 @@ def ms_deform_attn_reference(value: torch.Tensor, spatial_shapes: list[tuple[int
     return out.view(B, M * D, Q).transpose(1, 2).contiguous()
 
 
-DENSE_LIMIT = 2**25  # B * M * Q * S entries up to which training builds the sampling matrix densely (128 MB fp32)
-
-
 def ms_deform_attn_gather(value: torch.Tensor, spatial_shapes: list[tuple[int, int]],
                           sampling_locations: torch.Tensor, attention_weights: torch.Tensor,
                           value_index: torch.Tensor | None = None) -> torch.Tensor:
     """The gather formulation (shapes as :func:`ms_deform_attn`). Every point's 4 bilinear taps become (value
-    token, weight) pairs (:func:`bilinear_taps`); then either one weighted ``embedding_bag`` over the taps of
-    each (query, head), or, when gradients are needed and the maps are small (SCA's camera features, under
-    ``DENSE_LIMIT``), the taps scattered into a dense [B*M, Q, S] sampling matrix and one batched matmul:
-    ``embedding_bag``'s own backward is slower than the reference's, two matmuls and a gather are not.
+    row, weight) pairs (:func:`bilinear_taps`), and :class:`TapSum` sums the rows of each (query, head).
 
     ``value_index`` [B, Q] (int64, optional): the value map (an index into value's first dimension) each query
     reads, instead of its own batch entry; spatial cross-attention passes its (query, camera) pairs this way."""
     S, M, D = value.shape[1:]
     B, Q = sampling_locations.shape[:2]
     tokens, weights = bilinear_taps(spatial_shapes, sampling_locations, attention_weights)  # [B, Q, M, T]
-    weights = weights.to(value.dtype)
-    needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (value, sampling_locations, attention_weights))
-    if needs_grad and value_index is None and B * M * Q * S <= DENSE_LIMIT:
-        A = value.new_zeros(B * M, Q, S).scatter_add_(2, tokens.transpose(1, 2).flatten(0, 1).long(),
-                                                      weights.transpose(1, 2).flatten(0, 1))  # [B*M, Q, S]
-        out = torch.bmm(A, value.permute(0, 2, 1, 3).reshape(B * M, S, D))  # [B*M, Q, D]
-        return out.view(B, M, Q, D).permute(0, 2, 1, 3).reshape(B, Q, M * D)
     itype = torch.int32 if value.numel() // D < 2**31 else torch.int64
     heads = torch.arange(M, device=value.device, dtype=itype).view(1, 1, M, 1)
     maps = torch.arange(B, device=value.device).view(B, 1) if value_index is None else value_index  # [B, 1 or Q]
     rows = (maps.to(itype)[..., None, None] * S + tokens.to(itype)) * M + heads  # row of (map, token, m) in value
-    out = F.embedding_bag(rows.flatten(0, 2), value.reshape(-1, D), per_sample_weights=weights.flatten(0, 2),
-                          mode="sum")
+    out = TapSum.apply(value.reshape(-1, D), rows.flatten(0, 2), weights.to(value.dtype).flatten(0, 2))
     return out.view(B, Q, M * D)
+
+
+class TapSum(torch.autograd.Function):
+    """out[n] = sum_t weights[n, t] * table[rows[n, t]]: one weighted ``embedding_bag`` over the rows of a
+    channels-last value table ([R, D]; rows [N, T] int32/int64, weights [N, T] -> out [N, D]).
+
+    ``embedding_bag``'s own backward for the table sorts and scatters one row per tap, serially; here the table's
+    gradient is the same kind of sum read the other way, grad_table[r] = sum over the taps reading r of
+    weight x grad_out[bag]: the taps are sorted by row once (a CSR layout) and one more ``embedding_bag`` sums
+    grad_out's rows per table row. The weights' gradient, one dot product per tap, is ``embedding_bag``'s own,
+    recomputed with the table detached."""
+
+    @staticmethod
+    def forward(ctx, table: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(table, rows, weights)
+        return F.embedding_bag(rows, table, per_sample_weights=weights, mode="sum")  # [N, D]
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor):
+        table, rows, weights = ctx.saved_tensors
+        grad_out = grad_out.contiguous()
+        grad_table = grad_weights = None
+        if ctx.needs_input_grad[0]:
+            T, flat = rows.shape[1], rows.reshape(-1)
+            order = torch.sort(flat).indices  # taps by table row
+            offsets = torch.zeros(table.shape[0] + 1, dtype=torch.int64, device=table.device)
+            torch.cumsum(torch.bincount(flat, minlength=table.shape[0]), 0, out=offsets[1:])
+            grad_table = F.embedding_bag(torch.div(order, T, rounding_mode="floor"), grad_out, offsets,
+                                         per_sample_weights=weights.reshape(-1)[order], mode="sum",
+                                         include_last_offset=True)  # [R, D]
+        if ctx.needs_input_grad[2]:
+            with torch.enable_grad():
+                w = weights.detach().requires_grad_(True)
+                out = F.embedding_bag(rows, table.detach(), per_sample_weights=w, mode="sum")
+                grad_weights, = torch.autograd.grad(out, w, grad_out)
+        return grad_table, None, grad_weights
 
 
 def bilinear_taps(spatial_shapes: list[tuple[int, int]], sampling_locations: torch.Tensor,

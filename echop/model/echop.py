@@ -199,12 +199,21 @@ class EchoP(nn.Module):
         cur = (self.echo_world or self.world)(echo_s, select_command(echo_trajs, rev), original=fut)
         return ((cur - bev) ** 2).mean(dim=(1, 2))
 
-    def prepare_for_inference(self) -> EchoP:
+    def prepare_for_inference(self, compile: bool = False) -> EchoP:
         """Inference only, in place: BatchNorm folded into the backbone's convolutions, channels-last
         activations (``Backbone.prepare_for_inference``); plans equal the trained model's to float rounding.
-        Deformable attention picks its fast path by itself."""
+        Deformable attention picks its fast path by itself.
+
+        ``compile``: the backbone and the BEV encoder also go through ``torch.compile`` (inductor) with their
+        weights frozen into the graphs (``freezing``: oneDNN's prepacked convolutions and matmuls, fused
+        elementwise ops). It pays once the one-off compile (about a minute per input shape and history case on
+        2 CPU threads; it needs a C++ compiler) is spread over many frames; ``benchmarks.bench_model``
+        measures both. Frozen weights: never change the weights of a compiled model."""
         self.eval()
         self.backbone.prepare_for_inference()
+        if compile:
+            for module in (self.backbone, self.encoder):
+                module.compile(options={"freezing": True})
         return self
 
     def parameter_counts(self) -> dict[str, int]:
