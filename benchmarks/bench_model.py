@@ -4,7 +4,7 @@ variants measured in this run, interleaved so that drifts of the machine affect 
     python -m benchmarks.bench_model [--presets tiny paper] [--iters 3] [--skip-train-paper]
 
 1. Deformable attention alone at the paper's TSA and SCA shapes: the grid_sample reference against the gather
-   path, forward and forward + backward, with their max abs differences.
+   path, forward and forward + backward, their max abs differences, and how far each is from the float64 result.
 2. Eval forward per stage (backbone, BEV encoder without and with a previous BEV, head) for each preset:
    "reference" (grid_sample attention, BatchNorm as trained), "fast" (gather attention, BatchNorm folded,
    channels-last) and "compiled" (fast, then the backbone and encoder through torch.compile with frozen
@@ -44,22 +44,30 @@ def interleaved(fns: dict, iters: int) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------- kernels
-def kernel_inputs(shapes: list[tuple[int, int]], B: int, Q: int, M: int, P: int, spread: float) -> tuple:
+def kernel_inputs(shapes: list[tuple[int, int]], B: int, Q: int, M: int, P: int, spread: float, around_queries: bool) -> tuple:
+    """Random values, weights and locations: ``around_queries``, each of the Q = H x W queries samples within
+    ``spread`` (in map units) of its own cell centre, as TSA's points lie around their BEV cell; else the
+    points lie within ``spread`` of the map centre (1.0: anywhere on it)."""
     g = torch.Generator().manual_seed(0)
     D, L = 256 // M, len(shapes)
     S = sum(h * w for h, w in shapes)
     value = torch.randn(B, S, M, D, generator=g)
-    loc = 0.5 + spread * (torch.rand(B, Q, M, L, P, 2, generator=g) - 0.5)
+    centre = torch.full((Q, 2), 0.5)
+    if around_queries:
+        (h, w), = set(shapes)
+        i, j = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+        centre = torch.stack([(j.flatten() + 0.5) / w, (i.flatten() + 0.5) / h], -1)  # [Q, 2]
+    loc = centre[None, :, None, None, None] + spread * (torch.rand(B, Q, M, L, P, 2, generator=g) - 0.5)
     weights = torch.softmax(torch.randn(B, Q, M, L * P, generator=g), -1).view(B, Q, M, L, P)
     return value, shapes, loc, weights
 
 
 KERNEL_SHAPES = {
-    # TSA: 10000 BEV queries; the queue's two 100x100 BEVs are two levels; points within a few cells.
-    "tsa": dict(shapes=[(100, 100), (100, 100)], B=1, Q=10000, M=8, P=4, spread=0.1),
+    # TSA: 10000 BEV queries; the queue's two 100x100 BEVs are two levels; points within a few cells of their own.
+    "tsa": dict(shapes=[(100, 100), (100, 100)], B=1, Q=10000, M=8, P=4, spread=0.1, around_queries=True),
     # SCA: 6 cameras x the queries each sees (about 2500: a cell is seen by 1-2 of them), one 12x20 map (C5 of
-    # 640x384), 8 points (4 pillar heights x 2).
-    "sca": dict(shapes=[(12, 20)], B=6, Q=2500, M=8, P=8, spread=1.0),
+    # 640x384), 8 points (4 pillar heights x 2) anywhere on it.
+    "sca": dict(shapes=[(12, 20)], B=6, Q=2500, M=8, P=8, spread=1.0, around_queries=False),
 }
 
 
@@ -80,10 +88,15 @@ def kernel_timing(name: str, iters: int) -> dict:
     names = ("out", "grad_value", "grad_loc", "grad_weights")
     diffs = {k: float((x - y).detach().abs().max()) for k, x, y in zip(names, a, b)}
     scale = {k: float(y.detach().abs().max()) for k, y in zip(names, b)}
-    return {"shapes": {k: v for k, v in KERNEL_SHAPES[name].items() if k != "spread"},
+    leaves64 = [t.detach().double().requires_grad_(True) for t in leaves]  # the same inputs, the float64 sum
+    out64 = ms_deform_attn_reference(leaves64[0], shapes, leaves64[1], leaves64[2])
+    exact = (out64, *torch.autograd.grad(out64, leaves64, grad.double()))
+    off = {impl: {k: float((x.detach().double() - y).abs().max()) for k, x, y in zip(names, r, [t.detach() for t in exact])}
+           for impl, r in (("gather", a), ("reference", b))}
+    return {"shapes": KERNEL_SHAPES[name],
             "forward_s": {k: round(v, 4) for k, v in fwd.items()}, "forward_speedup": round(fwd["reference"] / fwd["gather"], 2),
             "fwd_bwd_s": {k: round(v, 4) for k, v in both.items()}, "fwd_bwd_speedup": round(both["reference"] / both["gather"], 2),
-            "max_abs_diff": diffs, "max_abs_of_reference": scale}
+            "max_abs_diff": diffs, "max_abs_of_reference": scale, "max_abs_diff_from_float64": off}
 
 
 # ---------------------------------------------------------------------------------------------- model

@@ -74,74 +74,102 @@ def ms_deform_attn_gather(value: torch.Tensor, spatial_shapes: list[tuple[int, i
                           sampling_locations: torch.Tensor, attention_weights: torch.Tensor,
                           value_index: torch.Tensor | None = None) -> torch.Tensor:
     """The gather formulation (shapes as :func:`ms_deform_attn`). Every point's 4 bilinear taps become (value
-    row, weight) pairs (:func:`bilinear_taps`), and :class:`TapSum` sums the rows of each (query, head).
+    row, weight) pairs (:func:`bilinear_taps`), and one weighted ``embedding_bag`` sums the rows of each
+    (query, head). The gradient of the weights (one dot product per tap) is ``embedding_bag``'s own; the
+    value's is :class:`ValueGradient`'s (``embedding_bag``'s sorts and scatters one row per tap, serially, and
+    is slower than ``grid_sample``'s).
 
     ``value_index`` [B, Q] (int64, optional): the value map (an index into value's first dimension) each query
     reads, instead of its own batch entry; spatial cross-attention passes its (query, camera) pairs this way."""
     S, M, D = value.shape[1:]
     B, Q = sampling_locations.shape[:2]
-    tokens, weights = bilinear_taps(spatial_shapes, sampling_locations, attention_weights)  # [B, Q, M, T]
+    value_grad = torch.is_grad_enabled() and value.requires_grad
+    tokens, weights, corners = bilinear_taps(spatial_shapes, sampling_locations, attention_weights, value_grad)
     itype = torch.int32 if value.numel() // D < 2**31 else torch.int64
     heads = torch.arange(M, device=value.device, dtype=itype).view(1, 1, M, 1)
     maps = torch.arange(B, device=value.device).view(B, 1) if value_index is None else value_index  # [B, 1 or Q]
-    rows = (maps.to(itype)[..., None, None] * S + tokens.to(itype)) * M + heads  # row of (map, token, m) in value
-    out = TapSum.apply(value.reshape(-1, D), rows.flatten(0, 2), weights.to(value.dtype).flatten(0, 2))
+    maps = maps.to(itype)[..., None, None]
+    rows = (maps * S + tokens.to(itype)) * M + heads  # [B, Q, M, T] row of (map, token, m) in value [B*S*M, D]
+    weights = weights.to(value.dtype).flatten(0, 2)  # [B*Q*M, T]
+    out = F.embedding_bag(rows.flatten(0, 2), value.detach().reshape(-1, D), per_sample_weights=weights, mode="sum")
+    if value_grad:
+        S_pad = sum((h + 2) * (w + 2) for h, w in spatial_shapes)
+        corner_rows = ((maps.long() * S_pad + corners) * M + heads).flatten(0, 2)  # [B*Q*M, L*P] in the padded table
+        out = ValueGradient.apply(out, value, corner_rows, weights.detach(), spatial_shapes)
     return out.view(B, Q, M * D)
 
 
-class TapSum(torch.autograd.Function):
-    """out[n] = sum_t weights[n, t] * table[rows[n, t]]: one weighted ``embedding_bag`` over the rows of a
-    channels-last value table ([R, D]; rows [N, T] int32/int64, weights [N, T] -> out [N, D]).
+class ValueGradient(torch.autograd.Function):
+    """Passes the attention's output through and gives the value its gradient: the same kind of sum as the
+    forward pass read the other way, grad_value[r] = sum over the taps that read row r of tap weight x
+    grad_out[(query, head)].
 
-    ``embedding_bag``'s own backward for the table sorts and scatters one row per tap, serially; here the table's
-    gradient is the same kind of sum read the other way, grad_table[r] = sum over the taps reading r of
-    weight x grad_out[bag]: the taps are sorted by row once (a CSR layout) and one more ``embedding_bag`` sums
-    grad_out's rows per table row. The weights' gradient, one dot product per tap, is ``embedding_bag``'s own,
-    recomputed with the table detached."""
+    It is worked out on the value map padded by one cell on each side, where a point's four taps are its
+    top-left corner and three fixed neighbours: the points are sorted once by corner row (a CSR layout, a
+    quarter of the taps), one ``embedding_bag`` per tap position sums grad_out's rows per corner, and each
+    sum lands on the map shifted by its tap's offset. Taps outside the map carry zero weight and fall into the
+    padding, which is cut off."""
 
     @staticmethod
-    def forward(ctx, table: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-        ctx.save_for_backward(table, rows, weights)
-        return F.embedding_bag(rows, table, per_sample_weights=weights, mode="sum")  # [N, D]
+    def forward(ctx, out: torch.Tensor, value: torch.Tensor, corner_rows: torch.Tensor, weights: torch.Tensor,
+                spatial_shapes: list[tuple[int, int]]) -> torch.Tensor:
+        """out [N, D]; value [B, S, M, D]; corner_rows [N, L*P]: each point's top-left tap as a row of the padded
+        table [B, S_pad, M]; weights [N, L*P*4] (taps in the order of :func:`bilinear_taps`)."""
+        ctx.save_for_backward(corner_rows, weights)
+        ctx.value_shape, ctx.spatial_shapes = value.shape, spatial_shapes
+        return out.view_as(out)
 
     @staticmethod
     def backward(ctx, grad_out: torch.Tensor):
-        table, rows, weights = ctx.saved_tensors
+        corner_rows, weights = ctx.saved_tensors
+        B, S, M, D = ctx.value_shape
+        pads = [(h + 2, w + 2) for h, w in ctx.spatial_shapes]
+        R = B * sum(h * w for h, w in pads) * M
+        points, flat = corner_rows.shape[1], corner_rows.reshape(-1)
+        itype = torch.int32 if flat.numel() < 2**31 else torch.int64  # embedding_bag's fast path takes int32
+        order = torch.sort(flat).indices  # points by corner row
+        offsets = torch.zeros(R + 1, dtype=itype, device=flat.device)
+        torch.cumsum(torch.bincount(flat, minlength=R), 0, dtype=itype, out=offsets[1:])
+        bags = torch.div(order, points, rounding_mode="trunc").to(itype)  # the (query, head) of each sorted point
+        tap_weights = weights.view(-1, 4).index_select(0, order)  # [N*L*P, 4] (y0x0, y0x1, y1x0, y1x1)
         grad_out = grad_out.contiguous()
-        grad_table = grad_weights = None
-        if ctx.needs_input_grad[0]:
-            T, flat = rows.shape[1], rows.reshape(-1)
-            order = torch.sort(flat).indices  # taps by table row
-            offsets = torch.zeros(table.shape[0] + 1, dtype=torch.int64, device=table.device)
-            torch.cumsum(torch.bincount(flat, minlength=table.shape[0]), 0, out=offsets[1:])
-            grad_table = F.embedding_bag(torch.div(order, T, rounding_mode="floor"), grad_out, offsets,
-                                         per_sample_weights=weights.reshape(-1)[order], mode="sum",
-                                         include_last_offset=True)  # [R, D]
-        if ctx.needs_input_grad[2]:
-            with torch.enable_grad():
-                w = weights.detach().requires_grad_(True)
-                out = F.embedding_bag(rows, table.detach(), per_sample_weights=w, mode="sum")
-                grad_weights, = torch.autograd.grad(out, w, grad_out)
-        return grad_table, None, grad_weights
+        sums = [F.embedding_bag(bags, grad_out, offsets, per_sample_weights=tap_weights[:, k].contiguous(), mode="sum",
+                                include_last_offset=True).view(B, -1, M, D) for k in range(4)]  # per corner [B, S_pad, M, D]
+        grad_value = grad_out.new_empty(B, S, M, D)
+        start = 0
+        for lvl, (h, w) in enumerate(ctx.spatial_shapes):  # pixel (y, x) is tap (dy, dx) of the corner (y-dy, x-dx)
+            y00, y01, y10, y11 = (t.split([a * b for a, b in pads], 1)[lvl].view(B, h + 2, w + 2, M, D) for t in sums)
+            level = grad_value[:, start:start + h * w].view(B, h, w, M, D)
+            level.copy_(y00[:, 1:h + 1, 1:w + 1]).add_(y01[:, 1:h + 1, :w]).add_(y10[:, :h, 1:w + 1]).add_(y11[:, :h, :w])
+            start += h * w
+        return grad_out, grad_value, None, None, None
 
 
 def bilinear_taps(spatial_shapes: list[tuple[int, int]], sampling_locations: torch.Tensor,
-                  attention_weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                  attention_weights: torch.Tensor, corners: bool = False
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """The value tokens [B, Q, M, T] (int32, in [0, S)) and weights [B, Q, M, T] of the T = L * P * 4 bilinear
     taps of every point: weight = attention x bilinear x inside-the-map (zero padding, ``align_corners=False``).
     Clamping and padding are worked out per axis on [B, Q, M, L, P] tensors; only the taps are 4x that size.
-    The weights carry the gradient to the locations (through the fractions) and to the attention weights."""
+    The weights carry the gradient to the locations (through the fractions) and to the attention weights.
+
+    With ``corners``, also each point's top-left tap [B, Q, M, L * P] (int64) as a token of the maps padded by
+    one cell on each side ((H + 2) x (W + 2) per level, levels one after the other), where its other taps are
+    the next column and row; else None."""
     B, Q, M, L, P, _ = sampling_locations.shape
     dev, i32 = sampling_locations.device, torch.int32
     if len(set(spatial_shapes)) == 1:  # one map size (TSA's queue, SCA's cameras): Python scalars, cheaper ops
         (H, W), Hmax, Wmax = spatial_shapes[0], spatial_shapes[0][0] - 1, spatial_shapes[0][1] - 1
         starts = torch.arange(L, device=dev, dtype=i32).view(L, 1) * (H * W) if L > 1 else 0
+        pad_starts = torch.arange(L, device=dev).view(L, 1) * ((H + 2) * (W + 2)) if L > 1 else 0
         Hf = Wf = None
     else:  # per level, broadcast over [..., L, P]
         hw = torch.tensor(spatial_shapes, device=dev, dtype=i32)  # [L, 2] (H, W)
         H, W = hw[:, 0].view(L, 1), hw[:, 1].view(L, 1)
         Hmax, Wmax = H - 1, W - 1
         starts = torch.cat([hw.new_zeros(1), (hw[:, 0] * hw[:, 1]).cumsum(0, dtype=i32)[:-1]]).view(L, 1)
+        pads = (hw[:, 0] + 2).long() * (hw[:, 1] + 2)
+        pad_starts = torch.cat([pads.new_zeros(1), pads.cumsum(0)[:-1]]).view(L, 1)
         Hf, Wf = H.to(sampling_locations.dtype), W.to(sampling_locations.dtype)
     x = sampling_locations[..., 0] * (W if Wf is None else Wf) - 0.5  # [B, Q, M, L, P] pixel coordinates
     y = sampling_locations[..., 1] * (H if Hf is None else Hf) - 0.5
@@ -158,4 +186,8 @@ def bilinear_taps(spatial_shapes: list[tuple[int, int]], sampling_locations: tor
     cx0, cx1 = x0.clamp(zero, Wmax), x1.clamp(zero, Wmax)
     ry0, ry1 = starts + y0.clamp(zero, Hmax) * W, starts + y1.clamp(zero, Hmax) * W
     tokens = torch.stack([ry0 + cx0, ry0 + cx1, ry1 + cx0, ry1 + cx1], -1)
-    return tokens.view(B, Q, M, L * P * 4), weights.view(B, Q, M, L * P * 4)
+    corner = None
+    if corners:  # a corner outside [-1, H-1] x [-1, W-1] has four zero-weight taps: clamping it changes no sum
+        one = -1 if Hf is None else torch.full((), -1, device=dev, dtype=i32)
+        corner = (pad_starts + (y0.clamp(one, Hmax) + 1).long() * (W + 2) + (x0.clamp(one, Wmax) + 1)).view(B, Q, M, L * P)
+    return tokens.view(B, Q, M, L * P * 4), weights.view(B, Q, M, L * P * 4), corner
