@@ -10,8 +10,9 @@ locations and the weights. Two formulations of the same sum:
 * ``ms_deform_attn_gather``: the four bilinear taps of every point become rows of the value table, which is
   read channels-last ([B, S, M, D] viewed as rows of D channels, no copy), and their bilinear weights are
   multiplied by the attention weights up front; one ``embedding_bag`` then gathers and sums the rows of
-  each (query, head) bag. The samples are never materialised; the backward sums grad_out's rows per value
-  row through the taps sorted by row, and takes one dot product per tap.
+  each (query, head) bag. The samples are never materialised; the backward takes one dot product per tap
+  for the weights, and sums grad_out's rows per value row through the points sorted by their top-left tap
+  (:class:`ValueGradient`).
 
 ``ms_deform_attn`` picks the gather path, except while exporting or tracing (ONNX has ``GridSample`` but no
 weighted ``EmbeddingBag``), where it uses the reference.
