@@ -149,6 +149,14 @@ def test_eval_writes_predictions_metrics_and_consistency(train_infos, infos, tmp
     assert cli.main(["eval", "--checkpoint", str(weights), "--infos", val, "--out", str(tmp_path / "ew")]) == 0
     with np.load(tmp_path / "ev" / "predictions.npz") as a, np.load(tmp_path / "ew" / "predictions.npz") as b:
         np.testing.assert_array_equal(a["pred_traj"], b["pred_traj"])
+    # --compile (backbone and encoder through torch.compile, weights frozen) plans as the eager model.
+    from torch._dynamo.utils import counters
+
+    graphs = counters["stats"]["unique_graphs"]
+    assert cli.main(["eval", "--checkpoint", str(weights), "--infos", val, "--out", str(tmp_path / "ec"), "--compile"]) == 0
+    assert counters["stats"]["unique_graphs"] > graphs  # it did compile
+    with np.load(tmp_path / "ew" / "predictions.npz") as a, np.load(tmp_path / "ec" / "predictions.npz") as b:
+        np.testing.assert_allclose(b["pred_traj"], a["pred_traj"], atol=1e-4, rtol=0)
     assert cli.main(["export-weights", "--checkpoint", run["last_checkpoint"], "--out", str(tmp_path / "w.pt")]) == 2
     for bad in (["--max-samples", "-1"], ["--subset", "-2"]):
         assert cli.main(["eval", "--checkpoint", str(weights), "--infos", val, "--out", str(tmp_path / "x"), *bad]) == 2
