@@ -82,11 +82,11 @@ def load_for_export(checkpoint: str, weights: str = "ema") -> tuple[EchoP, Train
     return model, cfg
 
 
-def export(checkpoint: str, out: str, fmt: str = "onnx", weights: str = "ema", opset: int = 18) -> Path:
-    """Write the inference step of ``checkpoint`` to ``out`` (``.onnx`` or ``.pt2``); returns the path."""
+def export(model: EchoP, out: str, fmt: str = "onnx", opset: int = 18) -> Path:
+    """Write the inference step of ``model`` (from :func:`load_for_export`) to ``out`` (``.onnx`` or ``.pt2``);
+    returns the path."""
     if fmt not in FORMATS:
         raise ExportError(f"unknown --format {fmt!r}; choose from {', '.join(FORMATS)}")
-    model, _ = load_for_export(checkpoint, weights)
     step, args = InferenceStep(model).eval(), example_inputs(model)
     path = Path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -104,7 +104,7 @@ def export(checkpoint: str, out: str, fmt: str = "onnx", weights: str = "ema", o
     return path
 
 
-def check_onnx(onnx_path: str, checkpoint: str, infos_path: str, samples: int = 8, weights: str = "ema",
+def check_onnx(onnx_path: str, model: EchoP, cfg: TrainConfig, infos_path: str, samples: int = 8,
                threads: int = 2) -> dict:
     """Run ``samples`` consecutive val samples through onnxruntime (CPU) and PyTorch, each frame fed the
     previous frame's BEV from its own runtime as a deployment would (none at a scene start); returns the max
@@ -114,7 +114,6 @@ def check_onnx(onnx_path: str, checkpoint: str, infos_path: str, samples: int = 
     from .data.dataset import PlanningDataset, collate
     from .data.infos import load_infos
 
-    model, cfg = load_for_export(checkpoint, weights)
     step = InferenceStep(model).eval()
     infos, _ = load_infos(infos_path)
     if not infos:
@@ -152,9 +151,10 @@ def check_onnx(onnx_path: str, checkpoint: str, infos_path: str, samples: int = 
 def run_export(args) -> int:
     if args.check and args.format != "onnx":
         raise ExportError("--check runs onnxruntime: it needs --format onnx")
-    path = export(args.checkpoint, args.out, args.format, args.weights, args.opset)
+    model, cfg = load_for_export(args.checkpoint, args.weights)
+    path = export(model, args.out, args.format, args.opset)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
     if args.check:
-        report = check_onnx(str(path), args.checkpoint, args.check, args.check_samples, args.weights)
+        report = check_onnx(str(path), model, cfg, args.check, args.check_samples)
         print(json.dumps(report, indent=1))
     return 0

@@ -25,7 +25,7 @@ def test_onnx_matches_pytorch_on_real_samples_with_and_without_a_previous_bev(ch
     assert cli.main(["export", "--checkpoint", checkpoint, "--out", str(out), "--check", str(infos[2]["val"]),
                      "--check-samples", "4"]) == 0
     assert out.stat().st_size > 1e6 and not list(tmp_path.glob(".partial-*"))
-    report = check_onnx(str(out), checkpoint, str(infos[2]["val"]), samples=4)
+    report = check_onnx(str(out), *load_for_export(checkpoint), str(infos[2]["val"]), samples=4)
     assert report["samples"] == 4
     assert report["max_abs_diff"]["traj (m)"] <= 1e-4 and report["max_abs_diff"]["bev"] <= 1e-3, report
     # The graph honours prev_exists: the same frame with and without the previous BEV plans differently, as in PyTorch.
@@ -53,9 +53,9 @@ def test_onnx_matches_pytorch_on_real_samples_with_and_without_a_previous_bev(ch
 
 
 def test_torch_export_program_matches_eager(checkpoint, tmp_path):
-    path = export(checkpoint, str(tmp_path / "echop.pt2"), "torch-export")
-    program = torch.export.load(str(path))
     model, _ = load_for_export(checkpoint)
+    path = export(model, str(tmp_path / "echop.pt2"), "torch-export")
+    program = torch.export.load(str(path))
     from echop.export import example_inputs
 
     args = example_inputs(model)

@@ -136,10 +136,11 @@ class ValueGradient(torch.autograd.Function):
         grad_out = grad_out.contiguous()
         sums = [F.embedding_bag(bags, grad_out, offsets, per_sample_weights=tap_weights[:, k].contiguous(), mode="sum",
                                 include_last_offset=True).view(B, -1, M, D) for k in range(4)]  # per corner [B, S_pad, M, D]
+        per_level = [t.split([a * b for a, b in pads], 1) for t in sums]  # [tap][level] [B, (H+2)(W+2), M, D]
         grad_value = grad_out.new_empty(B, S, M, D)
         start = 0
         for lvl, (h, w) in enumerate(ctx.spatial_shapes):  # pixel (y, x) is tap (dy, dx) of the corner (y-dy, x-dx)
-            y00, y01, y10, y11 = (t.split([a * b for a, b in pads], 1)[lvl].view(B, h + 2, w + 2, M, D) for t in sums)
+            y00, y01, y10, y11 = (t[lvl].view(B, h + 2, w + 2, M, D) for t in per_level)
             level = grad_value[:, start:start + h * w].view(B, h, w, M, D)
             level.copy_(y00[:, 1:h + 1, 1:w + 1]).add_(y01[:, 1:h + 1, :w]).add_(y10[:, :h, 1:w + 1]).add_(y11[:, :h, :w])
             start += h * w
