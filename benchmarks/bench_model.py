@@ -8,15 +8,19 @@ variants measured in this run, interleaved so that drifts of the machine affect 
 2. Eval forward per stage (backbone, BEV encoder without and with a previous BEV, head) for each preset:
    "reference" (grid_sample attention, BatchNorm as trained), "fast" (gather attention, BatchNorm folded,
    channels-last) and "compiled" (fast, then the backbone and encoder through torch.compile with frozen
-   weights; its compile time is in warm_up_s), all under inference_mode.
-3. Training step (forward + backward + AdamW) with cfc on and off, each with both attention paths; training
-   samples/s at the tiny preset.
+   weights; its compile time is in warm_up_s), all under inference_mode. The process keeps freed memory
+   (``echop.runtime.keep_freed_memory``, as the CLI does); "fast_glibc_malloc" runs the fast model with
+   glibc's malloc defaults around each call instead, and ``page_faults`` counts each variant's minor page
+   faults and system CPU time in one forward.
+3. Training step (forward + backward + AdamW) with cfc on and off, each with both attention paths, and the
+   gather path with glibc's malloc defaults; training samples/s at the tiny preset.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import resource
 import statistics
 import time
 from dataclasses import replace
@@ -27,6 +31,7 @@ import torch
 from echop.data.infos import CAMERAS
 from echop.model.deformable_attention import ms_deform_attn_gather, ms_deform_attn_reference
 from echop.model.echop import PRESETS, EchoP
+from echop.runtime import keep_freed_memory
 
 from tests.test_model import make_batch
 
@@ -121,6 +126,26 @@ def nuscenes_batch(cfg, B: int = 1, Q: int = 1) -> dict:
 
 
 VARIANTS = ("reference", "fast", "compiled")
+GLIBC_MALLOC = "fast_glibc_malloc"  # the fast model run with glibc's malloc defaults (no keep_freed_memory)
+
+
+def with_malloc(fn, keep: bool):
+    """``fn`` run with freed memory kept (``keep``) or with glibc's defaults; the process keeps it after."""
+    def run():
+        keep_freed_memory(keep)
+        try:
+            return fn()
+        finally:
+            keep_freed_memory(True)
+    return run
+
+
+def faults(fn) -> dict:
+    """Minor page faults and system CPU seconds of one call of ``fn``."""
+    r0 = resource.getrusage(resource.RUSAGE_SELF)
+    fn()
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
+    return {"minor_faults": r1.ru_minflt - r0.ru_minflt, "system_s": round(r1.ru_stime - r0.ru_stime, 3)}
 
 
 def variant(preset: str, name: str) -> EchoP:
@@ -157,13 +182,23 @@ def stage_latency(preset: str, iters: int, variants: tuple[str, ...] = VARIANTS)
         "head_s": lambda m: m.plan(bev, cmd, m.waypoints),
         "forward_s": lambda m: m(batch),
     }
-    for stage, fn in stages.items():
-        def run(k):
+    runs = {k: (m, True) for k, m in models.items()}
+    if "fast" in models:
+        runs[GLIBC_MALLOC] = (models["fast"], False)
+
+    def call(fn, k):
+        model, keep = runs[k]
+
+        def run():
             with torch.inference_mode():
-                fn(models[k])
-        t = interleaved({k: (lambda k=k: run(k)) for k in models}, iters)
+                fn(model)
+        return with_malloc(run, keep)
+
+    for stage, fn in stages.items():
+        t = interleaved({k: call(fn, k) for k in runs}, iters)
         out[stage] = {k: round(v, 4) for k, v in t.items()} | {
-            f"speedup_{k}": round(t["reference"] / t[k], 2) for k in models if k != "reference"}
+            f"speedup_{k}": round(t["reference"] / t[k], 2) for k in runs if k != "reference"}
+    out["page_faults"] = {k: faults(call(stages["forward_s"], k)) for k in runs}
     # one frame, no history
     out["max_abs_traj_diff_m"] = {k: float((plans["reference"] - p).abs().max()) for k, p in plans.items() if k != "reference"}
     return out
@@ -180,6 +215,7 @@ def train_steps(preset: str, iters: int) -> dict:
             m.encoder.set_attention_impl(impl)
             models[cfc, impl] = m
             opts[cfc, impl] = torch.optim.AdamW([p for p in m.parameters() if p.requires_grad], lr=1e-4)
+    models[True, GLIBC_MALLOC], opts[True, GLIBC_MALLOC] = models[True, "gather"], opts[True, "gather"]
     batch = nuscenes_batch(models[True, "gather"].cfg, B=1, Q=3)
 
     def step(key):
@@ -188,12 +224,14 @@ def train_steps(preset: str, iters: int) -> dict:
         loss.backward()
         opts[key].step()
 
-    t = interleaved({key: (lambda key=key: step(key)) for key in models}, iters)
+    t = interleaved({key: with_malloc(lambda key=key: step(key), key[1] != GLIBC_MALLOC) for key in models}, iters)
     name = lambda cfc, impl: f"cfc_{'on' if cfc else 'off'}_{impl}_s"
+    impls = ("reference", "gather", GLIBC_MALLOC)
     return {name(*k): round(v, 3) for k, v in t.items()} | {
         "cfc_on_over_off": round(t[True, "gather"] / t[False, "gather"], 3),
-        "samples_per_s_cfc_on": {impl: round(1 / t[True, impl], 2) for impl in ("reference", "gather")},
-        "gather_speedup_cfc_on": round(t[True, "reference"] / t[True, "gather"], 2)}
+        "samples_per_s_cfc_on": {impl: round(1 / t[True, impl], 2) for impl in impls},
+        "gather_speedup_cfc_on": round(t[True, "reference"] / t[True, "gather"], 2),
+        "kept_memory_speedup_cfc_on": round(t[True, GLIBC_MALLOC] / t[True, "gather"], 2)}
 
 
 def main() -> None:
@@ -203,6 +241,7 @@ def main() -> None:
     ap.add_argument("--skip-train-paper", action="store_true", help="the paper training steps take minutes")
     args = ap.parse_args()
     torch.set_num_threads(2)
+    keep_freed_memory()
     out = {"threads": torch.get_num_threads(), "batch": 1, "kernels": {}, "eval_forward": {}, "train_step": {}}
     for name in KERNEL_SHAPES:
         out["kernels"][name] = kernel_timing(name, args.iters)

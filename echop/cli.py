@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from .errors import EchopError, InputError
+from .runtime import keep_freed_memory
 
 
 def _image_size(text: str) -> tuple[int, int]:
@@ -354,6 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    keep_freed_memory()  # large tensors reuse mapped pages instead of page-faulting afresh (echop/runtime.py)
     try:
         return args.func(args)
     except EchopError as e:  # the user's input: a message, not a traceback

@@ -1,0 +1,27 @@
+import platform
+import resource
+
+import pytest
+import torch
+
+from echop.runtime import keep_freed_memory
+
+pytestmark = pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="mallopt is glibc's")
+
+
+def faults_of_a_second_large_tensor(mib: int = 64) -> int:
+    """Minor page faults while a tensor larger than glibc's 32 MiB mmap ceiling is allocated and written,
+    right after one of the same size was allocated, written and freed."""
+    torch.empty(mib * 2**18).fill_(1.0)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    torch.empty(mib * 2**18).fill_(1.0)
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+
+def test_kept_freed_memory_serves_the_next_large_tensor_without_page_faults():
+    assert keep_freed_memory(False)
+    fresh = min(faults_of_a_second_large_tensor() for _ in range(3))  # glibc: unmapped on free, faulted in again
+    assert keep_freed_memory(True)
+    kept = min(faults_of_a_second_large_tensor() for _ in range(6))  # the heap settles within a few rounds
+    assert fresh > 0, "with glibc's defaults a freed 64 MiB block goes back to the kernel every time"
+    assert kept * 10 <= fresh, (kept, fresh)
