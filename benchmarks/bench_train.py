@@ -18,6 +18,7 @@ from echop.config import load
 from echop.data.infos import load_infos
 from echop.data.prepare import prepare
 from echop.evaluate import evaluate
+from echop.runtime import keep_freed_memory
 from echop.synth.generate import SynthConfig, generate
 from echop.train import train
 
@@ -25,6 +26,7 @@ STEPS = 20
 
 
 def main() -> None:
+    keep_freed_memory()  # as the CLI, which the DDP run goes through
     out = {"cpu_count": os.cpu_count(), "preset": "tiny", "batch_per_process": 1}
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "synth"
