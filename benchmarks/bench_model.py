@@ -8,18 +8,20 @@ variants measured in this run, interleaved so that drifts of the machine affect 
 2. Eval forward per stage (backbone, BEV encoder without and with a previous BEV, head) for each preset:
    "reference" (grid_sample attention, BatchNorm as trained), "fast" (gather attention, BatchNorm folded,
    channels-last) and "compiled" (fast, then the backbone and encoder through torch.compile with frozen
-   weights; its compile time is in warm_up_s), all under inference_mode. The process keeps freed memory
-   (``echop.runtime.keep_freed_memory``, as the CLI does); "fast_glibc_malloc" runs the fast model with
-   glibc's malloc defaults around each call instead, and ``page_faults`` counts each variant's minor page
-   faults and system CPU time in one forward.
-3. Training step (forward + backward + AdamW) with cfc on and off, each with both attention paths, and the
-   gather path with glibc's malloc defaults; training samples/s at the tiny preset.
+   weights; its compile time is in warm_up_s), all under inference_mode; ``one_forward``: each variant's
+   seconds, minor page faults and system CPU seconds in one more forward.
+3. Training step (forward + backward + AdamW) with cfc on and off, each with both attention paths; training
+   samples/s at the tiny preset.
+4. ``malloc``: the fast eval forward and the (gather, cfc on) training step in two worker processes, one that
+   keeps freed memory (``echop.runtime.keep_freed_memory``, as the CLI and the rest of this benchmark do) and
+   one with glibc's defaults, called in turn.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import resource
 import statistics
 import time
@@ -126,26 +128,14 @@ def nuscenes_batch(cfg, B: int = 1, Q: int = 1) -> dict:
 
 
 VARIANTS = ("reference", "fast", "compiled")
-GLIBC_MALLOC = "fast_glibc_malloc"  # the fast model run with glibc's malloc defaults (no keep_freed_memory)
 
 
-def with_malloc(fn, keep: bool):
-    """``fn`` run with freed memory kept (``keep``) or with glibc's defaults; the process keeps it after."""
-    def run():
-        keep_freed_memory(keep)
-        try:
-            return fn()
-        finally:
-            keep_freed_memory(True)
-    return run
-
-
-def faults(fn) -> dict:
-    """Minor page faults and system CPU seconds of one call of ``fn``."""
-    r0 = resource.getrusage(resource.RUSAGE_SELF)
+def timed(fn) -> dict:
+    """Seconds, minor page faults and system CPU seconds of one call of ``fn``."""
+    r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
     fn()
-    r1 = resource.getrusage(resource.RUSAGE_SELF)
-    return {"minor_faults": r1.ru_minflt - r0.ru_minflt, "system_s": round(r1.ru_stime - r0.ru_stime, 3)}
+    seconds, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF)
+    return {"s": seconds, "minor_faults": r1.ru_minflt - r0.ru_minflt, "system_s": round(r1.ru_stime - r0.ru_stime, 3)}
 
 
 def variant(preset: str, name: str) -> EchoP:
@@ -182,23 +172,14 @@ def stage_latency(preset: str, iters: int, variants: tuple[str, ...] = VARIANTS)
         "head_s": lambda m: m.plan(bev, cmd, m.waypoints),
         "forward_s": lambda m: m(batch),
     }
-    runs = {k: (m, True) for k, m in models.items()}
-    if "fast" in models:
-        runs[GLIBC_MALLOC] = (models["fast"], False)
-
-    def call(fn, k):
-        model, keep = runs[k]
-
-        def run():
-            with torch.inference_mode():
-                fn(model)
-        return with_malloc(run, keep)
-
     for stage, fn in stages.items():
-        t = interleaved({k: call(fn, k) for k in runs}, iters)
+        def run(k):
+            with torch.inference_mode():
+                fn(models[k])
+        t = interleaved({k: (lambda k=k: run(k)) for k in models}, iters)
         out[stage] = {k: round(v, 4) for k, v in t.items()} | {
-            f"speedup_{k}": round(t["reference"] / t[k], 2) for k in runs if k != "reference"}
-    out["page_faults"] = {k: faults(call(stages["forward_s"], k)) for k in runs}
+            f"speedup_{k}": round(t["reference"] / t[k], 2) for k in models if k != "reference"}
+    out["one_forward"] = {k: timed(lambda k=k: run(k)) for k in models}
     # one frame, no history
     out["max_abs_traj_diff_m"] = {k: float((plans["reference"] - p).abs().max()) for k, p in plans.items() if k != "reference"}
     return out
@@ -215,7 +196,6 @@ def train_steps(preset: str, iters: int) -> dict:
             m.encoder.set_attention_impl(impl)
             models[cfc, impl] = m
             opts[cfc, impl] = torch.optim.AdamW([p for p in m.parameters() if p.requires_grad], lr=1e-4)
-    models[True, GLIBC_MALLOC], opts[True, GLIBC_MALLOC] = models[True, "gather"], opts[True, "gather"]
     batch = nuscenes_batch(models[True, "gather"].cfg, B=1, Q=3)
 
     def step(key):
@@ -224,14 +204,65 @@ def train_steps(preset: str, iters: int) -> dict:
         loss.backward()
         opts[key].step()
 
-    t = interleaved({key: with_malloc(lambda key=key: step(key), key[1] != GLIBC_MALLOC) for key in models}, iters)
+    t = interleaved({key: (lambda key=key: step(key)) for key in models}, iters)
     name = lambda cfc, impl: f"cfc_{'on' if cfc else 'off'}_{impl}_s"
-    impls = ("reference", "gather", GLIBC_MALLOC)
     return {name(*k): round(v, 3) for k, v in t.items()} | {
         "cfc_on_over_off": round(t[True, "gather"] / t[False, "gather"], 3),
-        "samples_per_s_cfc_on": {impl: round(1 / t[True, impl], 2) for impl in impls},
-        "gather_speedup_cfc_on": round(t[True, "reference"] / t[True, "gather"], 2),
-        "kept_memory_speedup_cfc_on": round(t[True, GLIBC_MALLOC] / t[True, "gather"], 2)}
+        "samples_per_s_cfc_on": {impl: round(1 / t[True, impl], 2) for impl in ("reference", "gather")},
+        "gather_speedup_cfc_on": round(t[True, "reference"] / t[True, "gather"], 2)}
+
+
+# ---------------------------------------------------------------------------------------------- malloc
+def malloc_worker(conn, keep: bool, preset: str, task: str) -> None:
+    """A process with freed memory kept or with glibc's defaults (a setting glibc cannot undo in one
+    process), holding the fast eval model or a (gather, cfc on) training model; each message runs one call
+    and answers ``timed``'s dict."""
+    if keep:
+        keep_freed_memory()
+    torch.set_num_threads(2)
+    if task == "eval_forward":
+        model = variant(preset, "fast")
+        batch = nuscenes_batch(model.cfg, B=1, Q=1)
+
+        def call():
+            with torch.inference_mode():
+                model(batch)
+    else:
+        torch.manual_seed(0)
+        model = EchoP(PRESETS[preset]()).train()
+        opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
+        batch = nuscenes_batch(model.cfg, B=1, Q=3)
+
+        def call():
+            loss = model(batch)["losses"]["total"]
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    while conn.recv():
+        conn.send(timed(call))
+
+
+def malloc_comparison(preset: str, task: str, iters: int) -> dict:
+    """Median seconds, page faults and system seconds per call with freed memory kept and with glibc's
+    defaults, in two worker processes called in turn (the first round warms up)."""
+    ctx = multiprocessing.get_context("spawn")
+    workers = {}
+    for name, keep in (("kept", True), ("glibc_default", False)):
+        parent, child = ctx.Pipe()
+        workers[name] = (ctx.Process(target=malloc_worker, args=(child, keep, preset, task), daemon=True), parent)
+        workers[name][0].start()
+    runs = {name: [] for name in workers}
+    for r in range(iters + 1):
+        for name, (_, conn) in workers.items():
+            conn.send(True)
+            result = conn.recv()
+            if r:
+                runs[name].append(result)
+    for proc, conn in workers.values():
+        conn.send(False)
+        proc.join()
+    out = {name: {k: round(statistics.median(x[k] for x in v), 4) for k in v[0]} for name, v in runs.items()}
+    return out | {"kept_speedup": round(out["glibc_default"]["s"] / out["kept"]["s"], 2)}
 
 
 def main() -> None:
@@ -242,7 +273,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(2)
     keep_freed_memory()
-    out = {"threads": torch.get_num_threads(), "batch": 1, "kernels": {}, "eval_forward": {}, "train_step": {}}
+    out = {"threads": torch.get_num_threads(), "batch": 1, "kernels": {}, "eval_forward": {}, "train_step": {}, "malloc": {}}
     for name in KERNEL_SHAPES:
         out["kernels"][name] = kernel_timing(name, args.iters)
         print(json.dumps({name: out["kernels"][name]}), flush=True)
@@ -253,6 +284,11 @@ def main() -> None:
             continue
         out["train_step"][preset] = train_steps(preset, args.iters if preset == "paper" else max(args.iters, 12))
         print(json.dumps({preset: out["train_step"][preset]}), flush=True)
+    for preset in args.presets:
+        tasks = ("eval_forward",) if preset == "paper" and args.skip_train_paper else ("eval_forward", "train_step")
+        out["malloc"][preset] = {task: malloc_comparison(preset, task, args.iters if preset == "paper" else 12)
+                                 for task in tasks}
+    print(json.dumps({"malloc": out["malloc"]}), flush=True)
     print(json.dumps(out, indent=1))
 
 

@@ -1,5 +1,8 @@
 import platform
 import resource
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -19,9 +22,11 @@ def faults_of_a_second_large_tensor(mib: int = 64) -> int:
 
 
 def test_kept_freed_memory_serves_the_next_large_tensor_without_page_faults():
-    assert keep_freed_memory(False)
-    fresh = min(faults_of_a_second_large_tensor() for _ in range(3))  # glibc: unmapped on free, faulted in again
-    assert keep_freed_memory(True)
+    code = ("from tests.test_runtime import faults_of_a_second_large_tensor as f; "
+            "print(min(f() for _ in range(3)))")  # a process with glibc's defaults
+    fresh = int(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                                   cwd=Path(__file__).parents[1]).stdout)
+    assert keep_freed_memory()
     kept = min(faults_of_a_second_large_tensor() for _ in range(6))  # the heap settles within a few rounds
     assert fresh > 0, "with glibc's defaults a freed 64 MiB block goes back to the kernel every time"
     assert kept * 10 <= fresh, (kept, fresh)
