@@ -185,26 +185,27 @@ def stage_latency(preset: str, iters: int, variants: tuple[str, ...] = VARIANTS)
     return out
 
 
-def train_steps(preset: str, iters: int) -> dict:
-    """Median training-step time with cfc on and off and both attention paths: the models share their
-    initial weights, and their steps are interleaved."""
-    models, opts = {}, {}
-    for cfc in (True, False):
-        for impl in ("reference", "gather"):
-            torch.manual_seed(0)
-            m = EchoP(replace(PRESETS[preset](), cfc=cfc)).train()
-            m.encoder.set_attention_impl(impl)
-            models[cfc, impl] = m
-            opts[cfc, impl] = torch.optim.AdamW([p for p in m.parameters() if p.requires_grad], lr=1e-4)
-    batch = nuscenes_batch(models[True, "gather"].cfg, B=1, Q=3)
+def training_step(preset: str, cfc: bool = True, impl: str = "gather"):
+    """One training step (forward + backward + AdamW) of a fresh model (seed 0, so models built alike share
+    their initial weights) on a 3-frame batch, as a function to call."""
+    torch.manual_seed(0)
+    model = EchoP(replace(PRESETS[preset](), cfc=cfc)).train()
+    model.encoder.set_attention_impl(impl)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
+    batch = nuscenes_batch(model.cfg, B=1, Q=3)
 
-    def step(key):
-        loss = models[key](batch)["losses"]["total"]
-        opts[key].zero_grad()
+    def step():
+        loss = model(batch)["losses"]["total"]
+        opt.zero_grad()
         loss.backward()
-        opts[key].step()
+        opt.step()
+    return step
 
-    t = interleaved({key: (lambda key=key: step(key)) for key in models}, iters)
+
+def train_steps(preset: str, iters: int) -> dict:
+    """Median training-step time with cfc on and off and both attention paths, steps interleaved."""
+    steps = {(cfc, impl): training_step(preset, cfc, impl) for cfc in (True, False) for impl in ("reference", "gather")}
+    t = interleaved(steps, iters)
     name = lambda cfc, impl: f"cfc_{'on' if cfc else 'off'}_{impl}_s"
     return {name(*k): round(v, 3) for k, v in t.items()} | {
         "cfc_on_over_off": round(t[True, "gather"] / t[False, "gather"], 3),
@@ -228,16 +229,7 @@ def malloc_worker(conn, keep: bool, preset: str, task: str) -> None:
             with torch.inference_mode():
                 model(batch)
     else:
-        torch.manual_seed(0)
-        model = EchoP(PRESETS[preset]()).train()
-        opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
-        batch = nuscenes_batch(model.cfg, B=1, Q=3)
-
-        def call():
-            loss = model(batch)["losses"]["total"]
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+        call = training_step(preset)
     while conn.recv():
         conn.send(timed(call))
 
