@@ -25,7 +25,7 @@ def test_kept_freed_memory_serves_the_next_large_tensor_without_page_faults():
     code = ("from tests.test_runtime import faults_of_a_second_large_tensor as f; "
             "print(min(f() for _ in range(3)))")  # a process with glibc's defaults
     fresh = int(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                                   cwd=Path(__file__).parents[1]).stdout)
+                               cwd=Path(__file__).parents[1]).stdout)
     assert keep_freed_memory()
     kept = min(faults_of_a_second_large_tensor() for _ in range(6))  # the heap settles within a few rounds
     assert fresh > 0, "with glibc's defaults a freed 64 MiB block goes back to the kernel every time"
