@@ -2,7 +2,7 @@
 
 glibc's ``malloc`` serves every block above its mmap threshold (at most 32 MiB) with a fresh ``mmap`` and
 hands it back to the kernel on ``free``. PyTorch's CPU tensors come from ``malloc``, so each large activation
-of every pass (the paper backbone's layer1 outputs are 94 MiB) is page-faulted in and zeroed by the kernel
+of every pass (the paper backbone's layer1 outputs are 90 MiB) is page-faulted in and zeroed by the kernel
 again. :func:`keep_freed_memory` keeps freed blocks in the heap for reuse instead, the effect of the
 jemalloc/tcmalloc preload that PyTorch's CPU performance guide recommends, with glibc's own allocator; the
 process then keeps its peak memory until it exits. ``benchmarks.bench_model`` measures it against glibc's
