@@ -82,21 +82,17 @@ def ms_deform_attn_gather(value: torch.Tensor, spatial_shapes: list[tuple[int, i
 
     ``value_index`` [B, Q] (int64, optional): the value map (an index into value's first dimension) each query
     reads, instead of its own batch entry; spatial cross-attention passes its (query, camera) pairs this way."""
-    S, M, D = value.shape[1:]
+    M, D = value.shape[2:]
     B, Q = sampling_locations.shape[:2]
     value_grad = torch.is_grad_enabled() and value.requires_grad
-    tokens, weights, corners = bilinear_taps(spatial_shapes, sampling_locations, attention_weights, value_grad)
-    itype = torch.int32 if value.numel() // D < 2**31 else torch.int64
-    heads = torch.arange(M, device=value.device, dtype=itype).view(1, 1, M, 1)
+    itype = torch.int32 if value.numel() // D < 2**31 else torch.int64  # embedding_bag's fast path takes int32
     maps = torch.arange(B, device=value.device).view(B, 1) if value_index is None else value_index  # [B, 1 or Q]
-    maps = maps.to(itype)[..., None, None]
-    rows = (maps * S + tokens.to(itype)) * M + heads  # [B, Q, M, T] row of (map, token, m) in value [B*S*M, D]
+    rows, weights, corner_rows = bilinear_taps(spatial_shapes, sampling_locations, attention_weights, maps.to(itype),
+                                               value_grad)
     weights = weights.to(value.dtype).flatten(0, 2)  # [B*Q*M, T]
     out = F.embedding_bag(rows.flatten(0, 2), value.detach().reshape(-1, D), per_sample_weights=weights, mode="sum")
     if value_grad:
-        S_pad = sum((h + 2) * (w + 2) for h, w in spatial_shapes)
-        corner_rows = ((maps.long() * S_pad + corners) * M + heads).flatten(0, 2)  # [B*Q*M, L*P] in the padded table
-        out = ValueGradient.apply(out, value, corner_rows, weights.detach(), spatial_shapes)
+        out = ValueGradient.apply(out, value, corner_rows.flatten(0, 2), weights.detach(), spatial_shapes)
     return out.view(B, Q, M * D)
 
 
@@ -148,18 +144,21 @@ class ValueGradient(torch.autograd.Function):
 
 
 def bilinear_taps(spatial_shapes: list[tuple[int, int]], sampling_locations: torch.Tensor,
-                  attention_weights: torch.Tensor, corners: bool = False
+                  attention_weights: torch.Tensor, maps: torch.Tensor, corners: bool = False
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """The value tokens [B, Q, M, T] (int32, in [0, S)) and weights [B, Q, M, T] of the T = L * P * 4 bilinear
-    taps of every point: weight = attention x bilinear x inside-the-map (zero padding, ``align_corners=False``).
-    Clamping and padding are worked out per axis on [B, Q, M, L, P] tensors; only the taps are 4x that size.
+    """The value rows [B, Q, M, T] and weights [B, Q, M, T] of the T = L * P * 4 bilinear taps of every point:
+    weight = attention x bilinear x inside-the-map (zero padding, ``align_corners=False``); row = the tap's
+    (map, token, head) in the value table [maps * S * M, D] (the value [maps, S, M, D] viewed so), with
+    ``maps`` [B, 1 or Q] the map each query reads (its dtype, int32 or int64, is the rows'). Clamping, padding
+    and the rows' strides are worked out per axis on [B, Q, M, L, P] tensors; only the taps are 4x that size.
     The weights carry the gradient to the locations (through the fractions) and to the attention weights.
 
-    With ``corners``, also each point's top-left tap [B, Q, M, L * P] (int64) as a token of the maps padded by
+    With ``corners``, also each point's top-left tap [B, Q, M, L * P] (int64) as a row of the maps padded by
     one cell on each side ((H + 2) x (W + 2) per level, levels one after the other), where its other taps are
     the next column and row; else None."""
     B, Q, M, L, P, _ = sampling_locations.shape
     dev, i32 = sampling_locations.device, torch.int32
+    S = sum(h * w for h, w in spatial_shapes)
     if len(set(spatial_shapes)) == 1:  # one map size (TSA's queue, SCA's cameras): Python scalars, cheaper ops
         (H, W), Hmax, Wmax = spatial_shapes[0], spatial_shapes[0][0] - 1, spatial_shapes[0][1] - 1
         starts = torch.arange(L, device=dev, dtype=i32).view(L, 1) * (H * W) if L > 1 else 0
@@ -173,6 +172,8 @@ def bilinear_taps(spatial_shapes: list[tuple[int, int]], sampling_locations: tor
         pads = (hw[:, 0] + 2).long() * (hw[:, 1] + 2)
         pad_starts = torch.cat([pads.new_zeros(1), pads.cumsum(0)[:-1]]).view(L, 1)
         Hf, Wf = H.to(sampling_locations.dtype), W.to(sampling_locations.dtype)
+    heads = torch.arange(M, device=dev).view(1, 1, M, 1, 1)
+    maps = maps.view(B, -1, 1, 1, 1)  # [B, 1 or Q, 1, 1, 1]
     x = sampling_locations[..., 0] * (W if Wf is None else Wf) - 0.5  # [B, Q, M, L, P] pixel coordinates
     y = sampling_locations[..., 1] * (H if Hf is None else Hf) - 0.5
     x0f, y0f = x.detach().floor(), y.detach().floor()
@@ -185,11 +186,15 @@ def bilinear_taps(spatial_shapes: list[tuple[int, int]], sampling_locations: tor
     ay1 = torch.where((y1 >= 0) & (y1 < H), fy * attention_weights, 0.0)
     weights = torch.stack([ay0 * wx0, ay0 * wx1, ay1 * wx0, ay1 * wx1], -1)  # [B, Q, M, L, P, 4]
     zero = 0 if Hf is None else torch.zeros((), device=dev, dtype=i32)
-    cx0, cx1 = x0.clamp(zero, Wmax), x1.clamp(zero, Wmax)
-    ry0, ry1 = starts + y0.clamp(zero, Hmax) * W, starts + y1.clamp(zero, Hmax) * W
-    tokens = torch.stack([ry0 + cx0, ry0 + cx1, ry1 + cx0, ry1 + cx1], -1)
+    first = (maps * S + starts) * M + heads.to(maps.dtype)  # [B, 1 or Q, M, L, 1]: row of each level's token 0
+    cx0, cx1 = x0.clamp(zero, Wmax) * M, x1.clamp(zero, Wmax) * M  # a column is M rows on
+    ry0, ry1 = first + y0.clamp(zero, Hmax) * (W * M), first + y1.clamp(zero, Hmax) * (W * M)
+    rows = torch.stack([ry0 + cx0, ry0 + cx1, ry1 + cx0, ry1 + cx1], -1)
     corner = None
     if corners:  # a corner outside [-1, H-1] x [-1, W-1] has four zero-weight taps: clamping it changes no sum
         one = -1 if Hf is None else torch.full((), -1, device=dev, dtype=i32)
-        corner = (pad_starts + (y0.clamp(one, Hmax) + 1).long() * (W + 2) + (x0.clamp(one, Wmax) + 1)).view(B, Q, M, L * P)
-    return tokens.view(B, Q, M, L * P * 4), weights.view(B, Q, M, L * P * 4), corner
+        S_pad = sum((h + 2) * (w + 2) for h, w in spatial_shapes)
+        pad_first = (maps.long() * S_pad + pad_starts) * M + heads  # [B, 1 or Q, M, L, 1] in the padded maps
+        corner = (pad_first + (y0.clamp(one, Hmax) + 1).long() * ((W + 2) * M) + (x0.clamp(one, Wmax) + 1) * M
+                  ).view(B, Q, M, L * P)
+    return rows.view(B, Q, M, L * P * 4), weights.view(B, Q, M, L * P * 4), corner
