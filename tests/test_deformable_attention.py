@@ -9,6 +9,7 @@ import math
 import pytest
 import torch
 
+import echop.model.deformable_attention as da
 from echop.model.deformable_attention import ms_deform_attn, ms_deform_attn_gather, ms_deform_attn_reference
 
 
@@ -110,3 +111,41 @@ def test_auto_picks_gather_and_the_reference_while_tracing(monkeypatch):
     assert calls == ["gather", "reference"]
     with pytest.raises(ValueError, match="unknown deformable-attention implementation 'cuda'"):
         da.ms_deform_attn(value, [(3, 4)], loc, w, "cuda")
+
+
+def test_a_nan_location_gives_nan_where_it_is_read_and_nothing_else():
+    """Training stops on a non-finite loss: a NaN location must come out as NaN, not as an index error."""
+    value = torch.randn(1, 12, 1, 2, requires_grad=True)
+    loc = torch.rand(1, 2, 1, 1, 2, 2)
+    loc[0, 0, 0, 0, 1, 0] = float("nan")
+    out = ms_deform_attn_gather(value, [(3, 4)], loc, torch.full((1, 2, 1, 1, 2), 0.5))
+    assert out[0, 0].isnan().all() and out[0, 1].isfinite().all()
+    torch.testing.assert_close(out[0, 1], ms_deform_attn_reference(value, [(3, 4)], loc, torch.full((1, 2, 1, 1, 2), 0.5))[0, 1])
+
+
+def test_a_table_past_float32s_exact_integers_takes_int64_rows():
+    """2^24 + value rows: the gather path works its rows out in float64 and int64 (in float32 every odd row
+    past 2^24 would round to its neighbour); points on the far corner read what the reference reads."""
+    h = w = 4097  # (h + 3) * (w + 3) padded rows > 2^24
+    value = torch.randn(1, h * w, 1, 1)
+    g = torch.Generator().manual_seed(0)
+    loc = 1 - torch.rand(1, 64, 1, 1, 1, 2, generator=g) * 2 / w  # within the last two cells
+    weights = torch.ones(1, 64, 1, 1, 1)
+    out = ms_deform_attn_gather(value, [(h, w)], loc, weights)
+    exact = ms_deform_attn_reference(value.double(), [(h, w)], loc.double(), weights.double())  # float32's grid
+    torch.testing.assert_close(out.double(), exact, atol=1e-5, rtol=1e-5)  # coordinates are 2e-4 of a cell off here
+
+
+def test_the_tap_dot_products_agree_across_formulations_and_dtypes():
+    """The CPU's sampled matrix product (repeated rows included), embedding_bag's own weight gradient (the path
+    off the CPU) and the float32 result of bfloat16 inputs are the same dot products."""
+    g = torch.Generator().manual_seed(0)
+    table, grad_out = torch.randn(50, 8, generator=g), torch.randn(30, 8, generator=g)
+    rows = torch.randint(0, 50, (30, 16), generator=g, dtype=torch.int32)
+    rows[:, 1] = rows[:, 0]  # a repeated row in every bag
+    dots = da.tap_dots(grad_out, table, rows)
+    exact = (grad_out[:, None] * table[rows.long()]).sum(-1)
+    torch.testing.assert_close(dots, exact)
+    torch.testing.assert_close(da.tap_dots(grad_out, table, rows, sddmm=False), exact)
+    half = da.tap_dots(grad_out.bfloat16(), table.bfloat16(), rows)
+    torch.testing.assert_close(half, (grad_out.bfloat16().float()[:, None] * table.bfloat16().float()[rows.long()]).sum(-1))

@@ -7,18 +7,22 @@ locations and the weights. Two formulations of the same sum:
 
 * ``ms_deform_attn_reference``: ``grid_sample`` per level, then the weighted sum (mmcv's PyTorch fallback,
   ``multi_scale_deformable_attn_pytorch``). It materialises every sample [B*M, D, Q, L*P] before weighting.
-* ``ms_deform_attn_gather``: the four bilinear taps of every point become rows of the value table, which is
-  read channels-last ([B, S, M, D] viewed as rows of D channels, no copy), and their bilinear weights are
-  multiplied by the attention weights up front; one ``embedding_bag`` then gathers and sums the rows of
-  each (query, head) bag. The samples are never materialised; the backward takes one dot product per tap
-  for the weights, and sums grad_out's rows per value row through the points sorted by their top-left tap
-  (:class:`ValueGradient`).
+* ``ms_deform_attn_gather``: the value maps are padded with zeros, so that the four bilinear taps of every
+  point are rows of the value table (read channels-last, rows of D channels) with no bounds to check; their
+  bilinear weights are multiplied by the attention weights up front, and one ``embedding_bag`` gathers and
+  sums the rows of each (query, head) bag. The samples are never materialised. The backward is written out
+  (:class:`TapSum`): a sampled matrix product gives every tap's dot product with grad_out, from which the
+  chain rule through the bilinear weights reaches the attention weights and the locations; the value's
+  gradient sums grad_out's rows per value row through the points sorted by their top-left tap.
 
 ``ms_deform_attn`` picks the gather path, except while exporting or tracing (ONNX has ``GridSample`` but no
 weighted ``EmbeddingBag``), where it uses the reference.
 """
 
 from __future__ import annotations
+
+import warnings
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -74,127 +78,189 @@ def ms_deform_attn_reference(value: torch.Tensor, spatial_shapes: list[tuple[int
 def ms_deform_attn_gather(value: torch.Tensor, spatial_shapes: list[tuple[int, int]],
                           sampling_locations: torch.Tensor, attention_weights: torch.Tensor,
                           value_index: torch.Tensor | None = None) -> torch.Tensor:
-    """The gather formulation (shapes as :func:`ms_deform_attn`). Every point's 4 bilinear taps become (value
-    row, weight) pairs (:func:`bilinear_taps`), and one weighted ``embedding_bag`` sums the rows of each
-    (query, head). The gradient of the weights (one dot product per tap) is ``embedding_bag``'s own; the
-    value's is :class:`ValueGradient`'s (``embedding_bag``'s sorts and scatters one row per tap, serially, and
-    is slower than ``grid_sample``'s).
+    """The gather formulation (shapes as :func:`ms_deform_attn`). The value maps are padded with zeros
+    (:func:`padded_table`), so that every point's 4 bilinear taps are rows of the table with no bounds to check
+    (:func:`bilinear_taps`), and :class:`TapSum` sums the rows of each (query, head) with their weights.
 
     ``value_index`` [B, Q] (int64, optional): the value map (an index into value's first dimension) each query
     reads, instead of its own batch entry; spatial cross-attention passes its (query, camera) pairs this way."""
-    M, D = value.shape[2:]
+    maps, _, M, D = value.shape
     B, Q = sampling_locations.shape[:2]
-    value_grad = torch.is_grad_enabled() and value.requires_grad
-    itype = torch.int32 if value.numel() // D < 2**31 else torch.int64  # embedding_bag's fast path takes int32
-    maps = torch.arange(B, device=value.device).view(B, 1) if value_index is None else value_index  # [B, 1 or Q]
-    rows, weights, corner_rows = bilinear_taps(spatial_shapes, sampling_locations, attention_weights, maps.to(itype),
-                                               value_grad)
-    weights = weights.to(value.dtype).flatten(0, 2)  # [B*Q*M, T]
-    out = F.embedding_bag(rows.flatten(0, 2), value.detach().reshape(-1, D), per_sample_weights=weights, mode="sum")
-    if value_grad:
-        out = ValueGradient.apply(out, value, corner_rows.flatten(0, 2), weights.detach(), spatial_shapes)
+    table = padded_table(value, spatial_shapes)  # [maps * S_pad * M, D]
+    # rows: int32 (embedding_bag's fast path) while they are exact in float32, where bilinear_taps works them out
+    itype = torch.int32 if table.shape[0] < 2**24 else torch.int64
+    index = torch.arange(B, device=value.device).view(B, 1) if value_index is None else value_index  # [B, 1 or Q]
+    out = TapSum.apply(table, sampling_locations, attention_weights, index.to(itype), spatial_shapes, M)
     return out.view(B, Q, M * D)
 
 
-class ValueGradient(torch.autograd.Function):
-    """Passes the attention's output through and gives the value its gradient: the same kind of sum as the
-    forward pass read the other way, grad_value[r] = sum over the taps that read row r of tap weight x
-    grad_out[(query, head)].
+def padded_table(value: torch.Tensor, spatial_shapes: list[tuple[int, int]]) -> torch.Tensor:
+    """value [maps, S, M, D] -> the value table [maps * S_pad * M, D]: each level's map with one row and column of
+    zeros before it and two after ((H + 3) x (W + 3) cells, levels one after the other, S_pad cells in all);
+    row ((map * S_pad) + cell) * M + head."""
+    B, S, M, D = value.shape
+    if len(set(spatial_shapes)) == 1:  # all levels alike: padded at once
+        (h, w), L = spatial_shapes[0], len(spatial_shapes)
+        levels = [value.view(B, L, h, w, M, D)]
+    else:
+        levels = [v.view(B, 1, h, w, M, D) for v, (h, w) in zip(value.split([h * w for h, w in spatial_shapes], 1), spatial_shapes)]
+    padded = [F.pad(v, (0, 0, 0, 0, 1, 2, 1, 2)).view(B, -1, M, D) for v in levels]  # [B, L_i * (H+3) * (W+3), M, D]
+    return (padded[0] if len(padded) == 1 else torch.cat(padded, 1)).view(-1, D)
 
-    It is worked out on the value map padded by one cell on each side, where a point's four taps are its
-    top-left corner and three fixed neighbours: the points are sorted once by corner row (a CSR layout, a
-    quarter of the taps), one ``embedding_bag`` per tap position sums grad_out's rows per corner, and each
-    sum lands on the map shifted by its tap's offset. Taps outside the map carry zero weight and fall into the
-    padding, which is cut off."""
+
+class TapSum(torch.autograd.Function):
+    """The deformable-attention sum on the padded table: the taps of every point (:func:`bilinear_taps`), then
+    out[(query, head)] = sum over its taps of weight x table[row], one weighted ``embedding_bag``. Its backward
+    is written out (``embedding_bag``'s own sorts and scatters one row per tap, serially, for the table, and
+    calls a BLAS dot product per tap for the weights; both are slower than ``grid_sample``'s):
+
+    * the table's gradient is the same kind of sum read the other way, grad_table[r] = sum over the taps that
+      read row r of weight x grad_out (:func:`table_gradient`);
+    * each tap's weight gets grad_out . table[row] (:func:`tap_dots`), and the chain rule through the bilinear
+      weights takes that to the attention weights and the locations (:func:`taps_backward`)."""
 
     @staticmethod
-    def forward(ctx, out: torch.Tensor, value: torch.Tensor, corner_rows: torch.Tensor, weights: torch.Tensor,
-                spatial_shapes: list[tuple[int, int]]) -> torch.Tensor:
-        """out [N, D]; value [B, S, M, D]; corner_rows [N, L*P]: each point's top-left tap as a row of the padded
-        table [B, S_pad, M]; weights [N, L*P*4] (taps in the order of :func:`bilinear_taps`)."""
-        ctx.save_for_backward(corner_rows, weights)
-        ctx.value_shape, ctx.spatial_shapes = value.shape, spatial_shapes
-        return out.view_as(out)
+    def forward(ctx, table: torch.Tensor, sampling_locations: torch.Tensor, attention_weights: torch.Tensor,
+                maps: torch.Tensor, spatial_shapes: list[tuple[int, int]], M: int) -> torch.Tensor:
+        """table [R, D] (:func:`padded_table`); locations and weights as :func:`ms_deform_attn`'s; maps [B, 1 or
+        Q] the map each query reads. Returns [B * Q * M, D]."""
+        grads = ctx.needs_input_grad[1] or ctx.needs_input_grad[2]
+        taps = bilinear_taps(spatial_shapes, sampling_locations, attention_weights, maps, grads)
+        rows, weights = taps.rows.flatten(0, 2), taps.weights.flatten(0, 2).to(table.dtype)  # [B * Q * M, T]
+        ctx.save_for_backward(table, rows, weights, attention_weights, *taps[2:])
+        ctx.spatial_shapes, ctx.M = spatial_shapes, M
+        return F.embedding_bag(rows, table, per_sample_weights=weights, mode="sum")
 
     @staticmethod
+    @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out: torch.Tensor):
-        corner_rows, weights = ctx.saved_tensors
-        B, S, M, D = ctx.value_shape
-        pads = [(h + 2, w + 2) for h, w in ctx.spatial_shapes]
-        R = B * sum(h * w for h, w in pads) * M
-        points, flat = corner_rows.shape[1], corner_rows.reshape(-1)
-        itype = torch.int32 if flat.numel() < 2**31 else torch.int64  # embedding_bag's fast path takes int32
-        order = torch.sort(flat).indices  # points by corner row
-        offsets = torch.zeros(R + 1, dtype=itype, device=flat.device)
-        torch.cumsum(torch.bincount(flat, minlength=R), 0, dtype=itype, out=offsets[1:])
-        bags = torch.div(order, points, rounding_mode="trunc").to(itype)  # the (query, head) of each sorted point
-        tap_weights = weights.view(-1, 4).index_select(0, order)  # [N*L*P, 4] (y0x0, y0x1, y1x0, y1x1)
+        table, rows, weights, attention_weights, *fractions = ctx.saved_tensors
         grad_out = grad_out.contiguous()
-        sums = [F.embedding_bag(bags, grad_out, offsets, per_sample_weights=tap_weights[:, k].contiguous(), mode="sum",
-                                include_last_offset=True).view(B, -1, M, D) for k in range(4)]  # per corner [B, S_pad, M, D]
-        per_level = [t.split([a * b for a, b in pads], 1) for t in sums]  # [tap][level] [B, (H+2)(W+2), M, D]
-        grad_value = grad_out.new_empty(B, S, M, D)
-        start = 0
-        for lvl, (h, w) in enumerate(ctx.spatial_shapes):  # pixel (y, x) is tap (dy, dx) of the corner (y-dy, x-dx)
-            y00, y01, y10, y11 = (t[lvl].view(B, h + 2, w + 2, M, D) for t in per_level)
-            level = grad_value[:, start:start + h * w].view(B, h, w, M, D)
-            level.copy_(y00[:, 1:h + 1, 1:w + 1]).add_(y01[:, 1:h + 1, :w]).add_(y10[:, :h, 1:w + 1]).add_(y11[:, :h, :w])
-            start += h * w
-        return grad_out, grad_value, None, None, None
+        grad_table = grad_loc = grad_attention = None
+        if ctx.needs_input_grad[0]:
+            maps = table.shape[0] // (sum((h + 3) * (w + 3) for h, w in ctx.spatial_shapes) * ctx.M)
+            grad_table = table_gradient(grad_out, rows, weights, ctx.spatial_shapes, maps, ctx.M)
+        if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
+            dots = tap_dots(grad_out, table, rows).view(*attention_weights.shape, 4)
+            grad_loc, grad_attention = taps_backward(dots, attention_weights, *fractions)
+            grad_loc, grad_attention = grad_loc.to(fractions[0].dtype), grad_attention.to(attention_weights.dtype)
+        return grad_table, grad_loc, grad_attention, None, None, None
+
+
+def table_gradient(grad_out: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor,
+                   spatial_shapes: list[tuple[int, int]], maps: int, M: int) -> torch.Tensor:
+    """grad_table [maps * S_pad * M, D] of :class:`TapSum` from grad_out [N, D]. A point's four taps are its
+    top-left row and three fixed neighbours in its padded map, so the points are sorted once by top-left row (a
+    CSR layout, a quarter of the taps), one ``embedding_bag`` per tap position sums grad_out's rows per
+    top-left row, and each sum lands on the map shifted by its tap's offset."""
+    D = grad_out.shape[1]
+    pads = [(h + 3, w + 3) for h, w in spatial_shapes]
+    R = maps * sum(h * w for h, w in pads) * M
+    corners = rows.view(-1, 4)[:, 0]  # [N * T / 4] each point's top-left row
+    order = torch.sort(corners).indices  # the points by top-left row
+    offsets = torch.zeros(R + 1, dtype=rows.dtype, device=rows.device)
+    torch.cumsum(torch.bincount(corners, minlength=R), 0, dtype=rows.dtype, out=offsets[1:])
+    bags = torch.div(order, rows.shape[1] // 4, rounding_mode="trunc").to(rows.dtype)  # each sorted point's (query, head)
+    tap_weights = weights.view(-1, 4).index_select(0, order)  # [N * T / 4, 4] (y0x0, y0x1, y1x0, y1x1)
+    sums = [F.embedding_bag(bags, grad_out, offsets, per_sample_weights=tap_weights[:, k].contiguous(), mode="sum",
+                            include_last_offset=True).view(maps, -1, M, D) for k in range(4)]  # [maps, S_pad, M, D]
+    grad, start = sums[0], 0
+    for h, w in pads:  # cell (y, x) is tap (dy, dx) of the top-left cell (y - dy, x - dx); taps never leave the map
+        g, s01, s10, s11 = (s[:, start:start + h * w].view(maps, h, w, M, D) for s in (grad, *sums[1:]))
+        g[:, :, 1:].add_(s01[:, :, :-1])
+        g[:, 1:].add_(s10[:, :-1])
+        g[:, 1:, 1:].add_(s11[:, :-1, :-1])
+        start += h * w
+    return grad.view(-1, D)
+
+
+def tap_dots(grad_out: torch.Tensor, table: torch.Tensor, rows: torch.Tensor, sddmm: bool | None = None) -> torch.Tensor:
+    """[N, T] grad_out[n] . table[rows[n, t]] for every tap. With ``sddmm`` (the default on the CPU) a sampled
+    matrix product on the taps' pattern (``torch.sparse.sampled_addmm``: a vectorised dot product per tap, in any
+    order, repeats allowed; float32 or float64), written into a zeroed buffer (given a fresh output it copies the
+    pattern twice); else ``embedding_bag``'s own weight gradient (cuSPARSE's SDDMM wants sorted, unique columns)."""
+    N, T = rows.shape
+    sddmm = grad_out.device.type == "cpu" if sddmm is None else sddmm
+    if sddmm and table.dtype not in (torch.float32, torch.float64):
+        table, grad_out = table.float(), grad_out.float()
+    dots = table.new_zeros(N * T)
+    if not sddmm:
+        with torch.enable_grad():
+            dots.requires_grad_(True)
+            out = F.embedding_bag(rows, table, per_sample_weights=dots.view(N, T), mode="sum")
+            return torch.autograd.grad(out, dots, grad_out)[0].view(N, T)
+    crow = torch.arange(0, N * T + 1, T, dtype=rows.dtype, device=rows.device)
+    with warnings.catch_warnings():  # "sparse CSR support is in beta"
+        warnings.simplefilter("ignore", UserWarning)
+        pattern = torch.sparse_csr_tensor(crow, rows.view(-1), dots, (N, table.shape[0]), check_invariants=False)
+        torch.sparse.sampled_addmm(pattern, grad_out, table.t(), beta=0.0, out=pattern)
+    return dots.view(N, T)
+
+
+class Taps(NamedTuple):
+    """The bilinear taps of every point; the last four only where gradients are wanted (else None)."""
+    rows: torch.Tensor  # [B, Q, M, L * P * 4] rows of the padded table (top-left, top-right, bottom-left, bottom-right)
+    weights: torch.Tensor  # [B, Q, M, L * P * 4] attention x bilinear weight
+    fx: torch.Tensor | None  # [B, Q, M, L, P] fraction of the column
+    fy: torch.Tensor | None  # [B, Q, M, L, P] fraction of the row
+    dx: torch.Tensor | None  # [B, Q, M, L, P] d column / d location x: W, or 0 where clamped
+    dy: torch.Tensor | None  # [B, Q, M, L, P] d row / d location y: H, or 0 where clamped
 
 
 def bilinear_taps(spatial_shapes: list[tuple[int, int]], sampling_locations: torch.Tensor,
-                  attention_weights: torch.Tensor, maps: torch.Tensor, corners: bool = False
-                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """The value rows [B, Q, M, T] and weights [B, Q, M, T] of the T = L * P * 4 bilinear taps of every point:
-    weight = attention x bilinear x inside-the-map (zero padding, ``align_corners=False``); row = the tap's
-    (map, token, head) in the value table [maps * S * M, D] (the value [maps, S, M, D] viewed so), with
-    ``maps`` [B, 1 or Q] the map each query reads (its dtype, int32 or int64, is the rows'). Clamping, padding
-    and the rows' strides are worked out per axis on [B, Q, M, L, P] tensors; only the taps are 4x that size.
-    The weights carry the gradient to the locations (through the fractions) and to the attention weights.
-
-    With ``corners``, also each point's top-left tap [B, Q, M, L * P] (int64) as a row of the maps padded by
-    one cell on each side ((H + 2) x (W + 2) per level, levels one after the other), where its other taps are
-    the next column and row; else None."""
+                  attention_weights: torch.Tensor, maps: torch.Tensor, grads: bool = False) -> Taps:
+    """The 4 bilinear taps of every point in :func:`padded_table`'s table, ``maps`` [B, 1 or Q] the map each
+    query reads (its dtype, int32 or int64, is the rows'); weight = attention x bilinear (``align_corners=False``).
+    In the padded map (coordinates + 1) a point clamped to [0, W + 1] x [0, H + 1] has its four taps on the map,
+    and a point outside the value map reads only zeros (clamping one that far out changes neither its sum nor its
+    zero gradient), so no tap needs a bounds check. With ``grads``, also what :func:`taps_backward` needs."""
     B, Q, M, L, P, _ = sampling_locations.shape
-    dev, i32 = sampling_locations.device, torch.int32
-    S = sum(h * w for h, w in spatial_shapes)
+    dev, itype = sampling_locations.device, maps.dtype
+    ftype = torch.float64 if itype == torch.int64 else sampling_locations.dtype  # the rows' arithmetic, exact
+    S_pad = sum((h + 3) * (w + 3) for h, w in spatial_shapes)
     if len(set(spatial_shapes)) == 1:  # one map size (TSA's queue, SCA's cameras): Python scalars, cheaper ops
-        (H, W), Hmax, Wmax = spatial_shapes[0], spatial_shapes[0][0] - 1, spatial_shapes[0][1] - 1
-        starts = torch.arange(L, device=dev, dtype=i32).view(L, 1) * (H * W) if L > 1 else 0
-        pad_starts = torch.arange(L, device=dev).view(L, 1) * ((H + 2) * (W + 2)) if L > 1 else 0
-        Hf = Wf = None
+        (H, W), Wp = spatial_shapes[0], spatial_shapes[0][1] + 3
+        starts = torch.arange(L, device=dev, dtype=ftype).view(L, 1) * ((H + 3) * Wp) if L > 1 else 0
+        zero = 0
     else:  # per level, broadcast over [..., L, P]
-        hw = torch.tensor(spatial_shapes, device=dev, dtype=i32)  # [L, 2] (H, W)
-        H, W = hw[:, 0].view(L, 1), hw[:, 1].view(L, 1)
-        Hmax, Wmax = H - 1, W - 1
-        starts = torch.cat([hw.new_zeros(1), (hw[:, 0] * hw[:, 1]).cumsum(0, dtype=i32)[:-1]]).view(L, 1)
-        pads = (hw[:, 0] + 2).long() * (hw[:, 1] + 2)
-        pad_starts = torch.cat([pads.new_zeros(1), pads.cumsum(0)[:-1]]).view(L, 1)
-        Hf, Wf = H.to(sampling_locations.dtype), W.to(sampling_locations.dtype)
-    heads = torch.arange(M, device=dev).view(1, 1, M, 1, 1)
-    maps = maps.view(B, -1, 1, 1, 1)  # [B, 1 or Q, 1, 1, 1]
-    x = sampling_locations[..., 0] * (W if Wf is None else Wf) - 0.5  # [B, Q, M, L, P] pixel coordinates
-    y = sampling_locations[..., 1] * (H if Hf is None else Hf) - 0.5
-    x0f, y0f = x.detach().floor(), y.detach().floor()
-    fx, fy = x - x0f, y - y0f
-    x0, y0 = x0f.to(i32), y0f.to(i32)
-    x1, y1 = x0 + 1, y0 + 1
-    wx0 = torch.where((x0 >= 0) & (x0 < W), 1 - fx, 0.0)
-    wx1 = torch.where((x1 >= 0) & (x1 < W), fx, 0.0)
-    ay0 = torch.where((y0 >= 0) & (y0 < H), (1 - fy) * attention_weights, 0.0)
-    ay1 = torch.where((y1 >= 0) & (y1 < H), fy * attention_weights, 0.0)
-    weights = torch.stack([ay0 * wx0, ay0 * wx1, ay1 * wx0, ay1 * wx1], -1)  # [B, Q, M, L, P, 4]
-    zero = 0 if Hf is None else torch.zeros((), device=dev, dtype=i32)
-    first = (maps * S + starts) * M + heads.to(maps.dtype)  # [B, 1 or Q, M, L, 1]: row of each level's token 0
-    cx0, cx1 = x0.clamp(zero, Wmax) * M, x1.clamp(zero, Wmax) * M  # a column is M rows on
-    ry0, ry1 = first + y0.clamp(zero, Hmax) * (W * M), first + y1.clamp(zero, Hmax) * (W * M)
-    rows = torch.stack([ry0 + cx0, ry0 + cx1, ry1 + cx0, ry1 + cx1], -1)
-    corner = None
-    if corners:  # a corner outside [-1, H-1] x [-1, W-1] has four zero-weight taps: clamping it changes no sum
-        one = -1 if Hf is None else torch.full((), -1, device=dev, dtype=i32)
-        S_pad = sum((h + 2) * (w + 2) for h, w in spatial_shapes)
-        pad_first = (maps.long() * S_pad + pad_starts) * M + heads  # [B, 1 or Q, M, L, 1] in the padded maps
-        corner = (pad_first + (y0.clamp(one, Hmax) + 1).long() * ((W + 2) * M) + (x0.clamp(one, Wmax) + 1) * M
-                  ).view(B, Q, M, L * P)
-    return rows.view(B, Q, M, L * P * 4), weights.view(B, Q, M, L * P * 4), corner
+        hw = torch.tensor(spatial_shapes, device=dev, dtype=ftype)  # [L, 2] (H, W)
+        H, W, Wp = hw[:, :1], hw[:, 1:], hw[:, 1:] + 3  # [L, 1]
+        starts = torch.cat([hw.new_zeros(1), ((hw[:, 0] + 3) * (hw[:, 1] + 3)).cumsum(0)[:-1]]).view(L, 1)
+        zero = hw.new_zeros(())
+    fractions = []
+    for coord, size in ((sampling_locations[..., 0], W), (sampling_locations[..., 1], H)):
+        c = (coord.to(ftype) * size).add_(0.5)  # [B, Q, M, L, P] column (row) in the padded map
+        derivative = ((c >= 0) & (c <= size + 1)) * size if grads else None  # clamp's gradient: inclusive
+        c.clamp_(zero, size + 1)
+        c0 = c.floor()
+        fractions.append((c0.nan_to_num_(0.0), c.sub_(c0), derivative))  # a NaN location: row 0, its weights NaN
+    (x0, fx, dx), (y0, fy, dy) = fractions
+    if ftype != sampling_locations.dtype:  # the weights in the locations' dtype
+        fx, fy, dx, dy = (t if t is None else t.to(sampling_locations.dtype) for t in (fx, fy, dx, dy))
+    a1 = fy * attention_weights  # attention x the bilinear weight of the lower row
+    a0 = attention_weights - a1
+    w01, w11 = a0 * fx, a1 * fx
+    weights = torch.stack([a0 - w01, w01, a1 - w11, w11], -1)  # [B, Q, M, L, P, 4]
+    heads = torch.arange(M, device=dev, dtype=ftype).view(1, 1, M, 1, 1)
+    first = (maps.view(B, -1, 1, 1, 1).to(ftype) * S_pad + starts) * M + heads  # [B, 1 or Q, M, L, 1]: each map's row 0
+    top_left = x0.mul_(M).add_(y0.mul_(Wp * M)).add_(first).to(itype)
+    steps = torch.tensor([0, 1, 0, 1], device=dev, dtype=itype) * M + torch.tensor([0, 0, 1, 1], device=dev, dtype=itype) * (
+        Wp * M if isinstance(Wp, int) else (Wp * M).to(itype).view(L, 1, 1))  # [4] or [L, 1, 4]: the taps' offsets
+    rows = (top_left[..., None] + steps).view(B, Q, M, L * P * 4)
+    return Taps(rows, weights.view(B, Q, M, L * P * 4), *((fx, fy, dx, dy) if grads else (None,) * 4))
+
+
+def taps_backward(dots: torch.Tensor, attention_weights: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor,
+                  dx: torch.Tensor, dy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The gradients of the locations [B, Q, M, L, P, 2] and of the attention weights [B, Q, M, L, P] from each
+    tap's grad_out . value, dots [B, Q, M, L, P, 4]: with u0 (u1) the upper (lower) row's dots interpolated along
+    x, a point's sample gives d/d attention = u0 + fy (u1 - u0), d/d fy = attention (u1 - u0) and
+    d/d fx = attention ((g01 - g00) + fy ((g11 - g10) - (g01 - g00)))."""
+    g00, g01, g10, g11 = dots.unbind(-1)
+    e0, e1 = g01 - g00, g11 - g10
+    u0 = torch.addcmul(g00, fx, e0)
+    d = torch.addcmul(g10, fx, e1).sub_(u0)
+    grad_attention = torch.addcmul(u0, fy, d)
+    grad_x = torch.addcmul(e0, fy, e1.sub_(e0)).mul_(attention_weights).mul_(dx)
+    grad_y = d.mul_(attention_weights).mul_(dy)
+    return torch.stack([grad_x, grad_y], -1), grad_attention
