@@ -375,7 +375,7 @@ def test_the_gpu_benchmark_runs_on_a_cpu_only_machine(capsys):
 
 
 def test_the_encoders_fast_paths_match_the_reference(monkeypatch):
-    """Inference (visible pairs), training (padded rebatching, ValueGradient) and the
+    """Inference (visible pairs), training (padded rebatching, TapSum's backward) and the
     export path (all queries, grid_sample) give the reference's BEV (grid_sample, padded) with the nuScenes rig,
     whose cameras see different numbers of cells, with and without a previous BEV."""
     from benchmarks.bench_model import nuscenes_batch

@@ -128,7 +128,7 @@ class TapSum(torch.autograd.Function):
         taps = bilinear_taps(spatial_shapes, sampling_locations, attention_weights, maps, grads)
         rows, weights = taps.rows.flatten(0, 2), taps.weights.flatten(0, 2).to(table.dtype)  # [B * Q * M, T]
         ctx.save_for_backward(table, rows, weights, attention_weights, *taps[2:])
-        ctx.spatial_shapes, ctx.M = spatial_shapes, M
+        ctx.spatial_shapes, ctx.M, ctx.loc_dtype = spatial_shapes, M, sampling_locations.dtype
         return F.embedding_bag(rows, table, per_sample_weights=weights, mode="sum")
 
     @staticmethod
@@ -138,24 +138,23 @@ class TapSum(torch.autograd.Function):
         grad_out = grad_out.contiguous()
         grad_table = grad_loc = grad_attention = None
         if ctx.needs_input_grad[0]:
-            maps = table.shape[0] // (sum((h + 3) * (w + 3) for h, w in ctx.spatial_shapes) * ctx.M)
-            grad_table = table_gradient(grad_out, rows, weights, ctx.spatial_shapes, maps, ctx.M)
+            grad_table = table_gradient(grad_out, rows, weights, ctx.spatial_shapes, table.shape[0], ctx.M)
         if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
             dots = tap_dots(grad_out, table, rows).view(*attention_weights.shape, 4)
             grad_loc, grad_attention = taps_backward(dots, attention_weights, *fractions)
-            grad_loc, grad_attention = grad_loc.to(fractions[0].dtype), grad_attention.to(attention_weights.dtype)
+            grad_loc, grad_attention = grad_loc.to(ctx.loc_dtype), grad_attention.to(attention_weights.dtype)
         return grad_table, grad_loc, grad_attention, None, None, None
 
 
 def table_gradient(grad_out: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor,
-                   spatial_shapes: list[tuple[int, int]], maps: int, M: int) -> torch.Tensor:
-    """grad_table [maps * S_pad * M, D] of :class:`TapSum` from grad_out [N, D]. A point's four taps are its
+                   spatial_shapes: list[tuple[int, int]], R: int, M: int) -> torch.Tensor:
+    """grad_table [R, D] of :class:`TapSum` (R = maps * S_pad * M rows) from grad_out [N, D]. A point's four taps are its
     top-left row and three fixed neighbours in its padded map, so the points are sorted once by top-left row (a
     CSR layout, a quarter of the taps), one ``embedding_bag`` per tap position sums grad_out's rows per
     top-left row, and each sum lands on the map shifted by its tap's offset."""
     D = grad_out.shape[1]
     pads = [(h + 3, w + 3) for h, w in spatial_shapes]
-    R = maps * sum(h * w for h, w in pads) * M
+    maps = R // (sum(h * w for h, w in pads) * M)
     corners = rows.view(-1, 4)[:, 0]  # [N * T / 4] each point's top-left row
     order = torch.sort(corners).indices  # the points by top-left row
     offsets = torch.zeros(R + 1, dtype=rows.dtype, device=rows.device)
