@@ -86,7 +86,7 @@ def ms_deform_attn_gather(value: torch.Tensor, spatial_shapes: list[tuple[int, i
     reads, instead of its own batch entry; spatial cross-attention passes its (query, camera) pairs this way."""
     maps, _, M, D = value.shape
     B, Q = sampling_locations.shape[:2]
-    table = padded_table(value, spatial_shapes)  # [maps * S_pad * M, D]
+    table = padded_table(value, spatial_shapes)  # [maps * M * S_pad, D]
     # rows: int32 (embedding_bag's fast path) while they are exact in float32, where bilinear_taps works them out
     itype = torch.int32 if table.shape[0] < 2**24 else torch.int64
     index = torch.arange(B, device=value.device).view(B, 1) if value_index is None else value_index  # [B, 1 or Q]
@@ -95,17 +95,18 @@ def ms_deform_attn_gather(value: torch.Tensor, spatial_shapes: list[tuple[int, i
 
 
 def padded_table(value: torch.Tensor, spatial_shapes: list[tuple[int, int]]) -> torch.Tensor:
-    """value [maps, S, M, D] -> the value table [maps * S_pad * M, D]: each level's map with one row and column of
-    zeros before it and two after ((H + 3) x (W + 3) cells, levels one after the other, S_pad cells in all);
-    row ((map * S_pad) + cell) * M + head."""
+    """value [maps, S, M, D] -> the value table [maps * M * S_pad, D], head-major (a (query, head)'s taps and the
+    backward's sums stay within one head's block): each level's map with one row and column of zeros before it
+    and two after ((H + 3) x (W + 3) cells, levels one after the other, S_pad cells in all); row
+    (map * M + head) * S_pad + cell."""
     B, S, M, D = value.shape
     if len(set(spatial_shapes)) == 1:  # all levels alike: padded at once
         (h, w), L = spatial_shapes[0], len(spatial_shapes)
         levels = [value.view(B, L, h, w, M, D)]
     else:
         levels = [v.view(B, 1, h, w, M, D) for v, (h, w) in zip(value.split([h * w for h, w in spatial_shapes], 1), spatial_shapes)]
-    padded = [F.pad(v, (0, 0, 0, 0, 1, 2, 1, 2)).view(B, -1, M, D) for v in levels]  # [B, L_i * (H+3) * (W+3), M, D]
-    return (padded[0] if len(padded) == 1 else torch.cat(padded, 1)).view(-1, D)
+    padded = [F.pad(v.permute(0, 4, 1, 2, 3, 5), (0, 0, 1, 2, 1, 2)).reshape(B, M, -1, D) for v in levels]  # [B, M, L_i * (H+3) * (W+3), D]
+    return (padded[0] if len(padded) == 1 else torch.cat(padded, 2)).view(-1, D)
 
 
 class TapSum(torch.autograd.Function):
@@ -148,7 +149,7 @@ class TapSum(torch.autograd.Function):
 
 def table_gradient(grad_out: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor,
                    spatial_shapes: list[tuple[int, int]], R: int, M: int) -> torch.Tensor:
-    """grad_table [R, D] of :class:`TapSum` (R = maps * S_pad * M rows) from grad_out [N, D]. A point's four taps are its
+    """grad_table [R, D] of :class:`TapSum` (R = maps * M * S_pad rows) from grad_out [N, D]. A point's four taps are its
     top-left row and three fixed neighbours in its padded map, so the points are sorted once by top-left row (a
     CSR layout, a quarter of the taps), one ``embedding_bag`` per tap position sums grad_out's rows per
     top-left row, and each sum lands on the map shifted by its tap's offset."""
@@ -162,10 +163,10 @@ def table_gradient(grad_out: torch.Tensor, rows: torch.Tensor, weights: torch.Te
     bags = torch.div(order, rows.shape[1] // 4, rounding_mode="trunc").to(rows.dtype)  # each sorted point's (query, head)
     tap_weights = weights.view(-1, 4).index_select(0, order)  # [N * T / 4, 4] (y0x0, y0x1, y1x0, y1x1)
     sums = [F.embedding_bag(bags, grad_out, offsets, per_sample_weights=tap_weights[:, k].contiguous(), mode="sum",
-                            include_last_offset=True).view(maps, -1, M, D) for k in range(4)]  # [maps, S_pad, M, D]
+                            include_last_offset=True).view(maps * M, -1, D) for k in range(4)]  # [maps * M, S_pad, D]
     grad, start = sums[0], 0
     for h, w in pads:  # cell (y, x) is tap (dy, dx) of the top-left cell (y - dy, x - dx); taps never leave the map
-        g, s01, s10, s11 = (s[:, start:start + h * w].view(maps, h, w, M, D) for s in (grad, *sums[1:]))
+        g, s01, s10, s11 = (s[:, start:start + h * w].view(maps * M, h, w, D) for s in (grad, *sums[1:]))
         g[:, :, 1:].add_(s01[:, :, :-1])
         g[:, 1:].add_(s10[:, :-1])
         g[:, 1:, 1:].add_(s11[:, :-1, :-1])
@@ -241,10 +242,10 @@ def bilinear_taps(spatial_shapes: list[tuple[int, int]], sampling_locations: tor
     w01, w11 = a0 * fx, a1 * fx
     weights = torch.stack([a0 - w01, w01, a1 - w11, w11], -1)  # [B, Q, M, L, P, 4]
     heads = torch.arange(M, device=dev, dtype=ftype).view(1, 1, M, 1, 1)
-    first = (maps.view(B, -1, 1, 1, 1).to(ftype) * S_pad + starts) * M + heads  # [B, 1 or Q, M, L, 1]: each map's row 0
-    top_left = x0.mul_(M).add_(y0.mul_(Wp * M)).add_(first).to(itype)
-    steps = torch.tensor([0, 1, 0, 1], device=dev, dtype=itype) * M + torch.tensor([0, 0, 1, 1], device=dev, dtype=itype) * (
-        Wp * M if isinstance(Wp, int) else (Wp * M).to(itype).view(L, 1, 1))  # [4] or [L, 1, 4]: the taps' offsets
+    first = (maps.view(B, -1, 1, 1, 1).to(ftype) * M + heads) * S_pad + starts  # [B, 1 or Q, M, L, 1]: each level's row 0
+    top_left = x0.add_(y0.mul_(Wp)).add_(first).to(itype)
+    steps = torch.tensor([0, 1, 0, 1], device=dev, dtype=itype) + torch.tensor([0, 0, 1, 1], device=dev, dtype=itype) * (
+        Wp if isinstance(Wp, int) else Wp.to(itype).view(L, 1, 1))  # [4] or [L, 1, 4]: the taps' offsets
     rows = (top_left[..., None] + steps).view(B, Q, M, L * P * 4)
     return Taps(rows, weights.view(B, Q, M, L * P * 4), *((fx, fy, dx, dy) if grads else (None,) * 4))
 
