@@ -2,9 +2,11 @@
 variants measured in this run, interleaved so that drifts of the machine affect both alike.
 
     python -m benchmarks.bench_model [--presets tiny paper] [--iters 3] [--skip-train-paper]
+    python -m benchmarks.bench_model --presets      # the kernels only
 
 1. Deformable attention alone at the paper's TSA and SCA shapes: the grid_sample reference against the gather
-   path, forward and forward + backward, their max abs differences, and how far each is from the float64 result.
+   path, forward and forward + backward (medians of at least 10 interleaved rounds: a round takes under a
+   second), their max abs differences, and how far each is from the float64 result.
 2. Eval forward per stage (backbone, BEV encoder without and with a previous BEV, head) for each preset:
    "reference" (grid_sample attention, BatchNorm as trained), "fast" (gather attention, BatchNorm folded,
    channels-last) and "compiled" (fast, then the backbone and encoder through torch.compile with frozen
@@ -259,7 +261,7 @@ def malloc_comparison(preset: str, task: str, iters: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--presets", nargs="+", default=["tiny", "paper"])
+    ap.add_argument("--presets", nargs="*", default=["tiny", "paper"], help="none: the kernels only")
     ap.add_argument("--iters", type=int, default=3)
     ap.add_argument("--skip-train-paper", action="store_true", help="the paper training steps take minutes")
     args = ap.parse_args()
@@ -267,7 +269,7 @@ def main() -> None:
     keep_freed_memory()
     out = {"threads": torch.get_num_threads(), "batch": 1, "kernels": {}, "eval_forward": {}, "train_step": {}, "malloc": {}}
     for name in KERNEL_SHAPES:
-        out["kernels"][name] = kernel_timing(name, args.iters)
+        out["kernels"][name] = kernel_timing(name, max(args.iters, 10))
         print(json.dumps({name: out["kernels"][name]}), flush=True)
     for preset in args.presets:
         out["eval_forward"][preset] = stage_latency(preset, args.iters)
