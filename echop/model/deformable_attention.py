@@ -104,8 +104,10 @@ def padded_table(value: torch.Tensor, spatial_shapes: list[tuple[int, int]]) -> 
         (h, w), L = spatial_shapes[0], len(spatial_shapes)
         levels = [value.view(B, L, h, w, M, D)]
     else:
-        levels = [v.view(B, 1, h, w, M, D) for v, (h, w) in zip(value.split([h * w for h, w in spatial_shapes], 1), spatial_shapes)]
-    padded = [F.pad(v.permute(0, 4, 1, 2, 3, 5), (0, 0, 1, 2, 1, 2)).reshape(B, M, -1, D) for v in levels]  # [B, M, L_i * (H+3) * (W+3), D]
+        split = value.split([h * w for h, w in spatial_shapes], 1)
+        levels = [v.view(B, 1, h, w, M, D) for v, (h, w) in zip(split, spatial_shapes)]
+    # [B, M, L_i, H+3, W+3, D] -> [B, M, L_i * (H+3) * (W+3), D]
+    padded = [F.pad(v.permute(0, 4, 1, 2, 3, 5), (0, 0, 1, 2, 1, 2)).reshape(B, M, -1, D) for v in levels]
     return (padded[0] if len(padded) == 1 else torch.cat(padded, 2)).view(-1, D)
 
 
@@ -149,10 +151,10 @@ class TapSum(torch.autograd.Function):
 
 def table_gradient(grad_out: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor,
                    spatial_shapes: list[tuple[int, int]], R: int, M: int) -> torch.Tensor:
-    """grad_table [R, D] of :class:`TapSum` (R = maps * M * S_pad rows) from grad_out [N, D]. A point's four taps are its
-    top-left row and three fixed neighbours in its padded map, so the points are sorted once by top-left row (a
-    CSR layout, a quarter of the taps), one ``embedding_bag`` per tap position sums grad_out's rows per
-    top-left row, and each sum lands on the map shifted by its tap's offset."""
+    """grad_table [R, D] of :class:`TapSum` (R = maps * M * S_pad rows) from grad_out [N, D]. A point's four
+    taps are its top-left row and three fixed neighbours in its padded map, so the points are sorted once by
+    top-left row (a CSR layout, a quarter of the taps), one ``embedding_bag`` per tap position sums grad_out's
+    rows per top-left row, and each sum lands on the map shifted by its tap's offset."""
     D = grad_out.shape[1]
     pads = [(h + 3, w + 3) for h, w in spatial_shapes]
     maps = R // (sum(h * w for h, w in pads) * M)
@@ -194,7 +196,7 @@ def tap_dots(grad_out: torch.Tensor, table: torch.Tensor, rows: torch.Tensor, sd
         warnings.simplefilter("ignore", UserWarning)
         pattern = torch.sparse_csr_tensor(crow, rows.view(-1), dots, (N, table.shape[0]), check_invariants=False)
         torch.sparse.sampled_addmm(pattern, grad_out, table.t(), beta=0.0, out=pattern)
-    return dots.view(N, T)
+    return pattern.values().view(N, T)
 
 
 class Taps(NamedTuple):
