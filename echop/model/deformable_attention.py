@@ -159,7 +159,8 @@ def table_gradient(grad_out: torch.Tensor, rows: torch.Tensor, weights: torch.Te
     pads = [(h + 3, w + 3) for h, w in spatial_shapes]
     maps = R // (sum(h * w for h, w in pads) * M)
     corners = rows.view(-1, 4)[:, 0]  # [N * T / 4] each point's top-left row
-    order = torch.sort(corners).indices  # the points by top-left row
+    keys = corners.to(torch.int16) if R <= 2**15 else corners  # (radix sort: int16 keys take half the passes)
+    order = torch.sort(keys).indices  # the points by top-left row
     offsets = torch.zeros(R + 1, dtype=rows.dtype, device=rows.device)
     torch.cumsum(torch.bincount(corners, minlength=R), 0, dtype=rows.dtype, out=offsets[1:])
     bags = torch.div(order, rows.shape[1] // 4, rounding_mode="trunc").to(rows.dtype)  # each sorted point's (query, head)
