@@ -232,9 +232,9 @@ def bilinear_taps(spatial_shapes: list[tuple[int, int]], sampling_locations: tor
         zero = hw.new_zeros(())
     fractions = []
     for coord, size in ((sampling_locations[..., 0], W), (sampling_locations[..., 1], H)):
-        c = (coord.to(ftype) * size).add_(0.5)  # [B, Q, M, L, P] column (row) in the padded map
-        derivative = ((c >= 0) & (c <= size + 1)) * size if grads else None  # clamp's gradient: inclusive
-        c.clamp_(zero, size + 1)
+        raw = (coord.to(ftype) * size).add_(0.5)  # [B, Q, M, L, P] column (row) in the padded map
+        c = raw.clamp(zero, size + 1)
+        derivative = torch.where(c == raw, size, 0.0) if grads else None  # clamp's gradient: inclusive bounds
         c0 = c.floor()
         fractions.append((c0.nan_to_num_(0.0), c.sub_(c0), derivative))  # a NaN location: row 0, its weights NaN
     (x0, fx, dx), (y0, fy, dy) = fractions
