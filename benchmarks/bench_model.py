@@ -86,7 +86,7 @@ def kernel_timing(name: str, iters: int) -> dict:
     with torch.no_grad():
         fwd = interleaved({k: (lambda f=f: f(value, shapes, loc, weights)) for k, f in impls.items()}, iters)
     leaves = [t.clone().requires_grad_(True) for t in (value, loc, weights)]
-    grad = torch.randn(value.shape[0], loc.shape[1], value.shape[2] * value.shape[3])
+    grad = torch.randn(value.shape[0], loc.shape[1], value.shape[2] * value.shape[3], generator=torch.Generator().manual_seed(1))
 
     def fwd_bwd(f):
         out = f(leaves[0], shapes, leaves[1], leaves[2])
