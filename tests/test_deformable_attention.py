@@ -100,8 +100,6 @@ def test_gather_matches_the_reference_in_float32(name, shapes, M, P, B, spread):
 
 
 def test_auto_picks_gather_and_the_reference_while_tracing(monkeypatch):
-    import echop.model.deformable_attention as da
-
     calls = []
     monkeypatch.setattr(da, "ms_deform_attn_gather", lambda *a: calls.append("gather") or ms_deform_attn_gather(*a))
     monkeypatch.setattr(da, "ms_deform_attn_reference", lambda *a: calls.append("reference") or ms_deform_attn_reference(*a))

@@ -84,14 +84,13 @@ def ms_deform_attn_gather(value: torch.Tensor, spatial_shapes: list[tuple[int, i
 
     ``value_index`` [B, Q] (int64, optional): the value map (an index into value's first dimension) each query
     reads, instead of its own batch entry; spatial cross-attention passes its (query, camera) pairs this way."""
-    maps, _, M, D = value.shape
     B, Q = sampling_locations.shape[:2]
     table = padded_table(value, spatial_shapes)  # [maps * M * S_pad, D]
     # rows: int32 (embedding_bag's fast path) while they are exact in float32, where bilinear_taps works them out
     itype = torch.int32 if table.shape[0] < 2**24 else torch.int64
     index = torch.arange(B, device=value.device).view(B, 1) if value_index is None else value_index  # [B, 1 or Q]
-    out = TapSum.apply(table, sampling_locations, attention_weights, index.to(itype), spatial_shapes, M)
-    return out.view(B, Q, M * D)
+    out = TapSum.apply(table, sampling_locations, attention_weights, index.to(itype), spatial_shapes)
+    return out.view(B, Q, -1)
 
 
 def padded_table(value: torch.Tensor, spatial_shapes: list[tuple[int, int]]) -> torch.Tensor:
@@ -114,8 +113,9 @@ def padded_table(value: torch.Tensor, spatial_shapes: list[tuple[int, int]]) -> 
 class TapSum(torch.autograd.Function):
     """The deformable-attention sum on the padded table: the taps of every point (:func:`bilinear_taps`), then
     out[(query, head)] = sum over its taps of weight x table[row], one weighted ``embedding_bag``. Its backward
-    is written out (``embedding_bag``'s own sorts and scatters one row per tap, serially, for the table, and
-    calls a BLAS dot product per tap for the weights; both are slower than ``grid_sample``'s):
+    is written out (``embedding_bag``'s own scatters one row per tap, serially, for the table, slower than
+    ``grid_sample``'s, and calls a BLAS dot product per tap for the weights, 46 of the 117 ms the SCA forward
+    and backward took with it):
 
     * the table's gradient is the same kind of sum read the other way, grad_table[r] = sum over the taps that
       read row r of weight x grad_out (:func:`table_gradient`);
@@ -124,14 +124,14 @@ class TapSum(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, table: torch.Tensor, sampling_locations: torch.Tensor, attention_weights: torch.Tensor,
-                maps: torch.Tensor, spatial_shapes: list[tuple[int, int]], M: int) -> torch.Tensor:
+                maps: torch.Tensor, spatial_shapes: list[tuple[int, int]]) -> torch.Tensor:
         """table [R, D] (:func:`padded_table`); locations and weights as :func:`ms_deform_attn`'s; maps [B, 1 or
         Q] the map each query reads. Returns [B * Q * M, D]."""
         grads = ctx.needs_input_grad[1] or ctx.needs_input_grad[2]
         taps = bilinear_taps(spatial_shapes, sampling_locations, attention_weights, maps, grads)
         rows, weights = taps.rows.flatten(0, 2), taps.weights.flatten(0, 2).to(table.dtype)  # [B * Q * M, T]
         ctx.save_for_backward(table, rows, weights, attention_weights, *taps[2:])
-        ctx.spatial_shapes, ctx.M, ctx.loc_dtype = spatial_shapes, M, sampling_locations.dtype
+        ctx.spatial_shapes, ctx.loc_dtype = spatial_shapes, sampling_locations.dtype
         return F.embedding_bag(rows, table, per_sample_weights=weights, mode="sum")
 
     @staticmethod
@@ -141,23 +141,23 @@ class TapSum(torch.autograd.Function):
         grad_out = grad_out.contiguous()
         grad_table = grad_loc = grad_attention = None
         if ctx.needs_input_grad[0]:
-            grad_table = table_gradient(grad_out, rows, weights, ctx.spatial_shapes, table.shape[0], ctx.M)
+            grad_table = table_gradient(grad_out, rows, weights, ctx.spatial_shapes, table.shape[0])
         if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
             dots = tap_dots(grad_out, table, rows).view(*attention_weights.shape, 4)
             grad_loc, grad_attention = taps_backward(dots, attention_weights, *fractions)
             grad_loc, grad_attention = grad_loc.to(ctx.loc_dtype), grad_attention.to(attention_weights.dtype)
-        return grad_table, grad_loc, grad_attention, None, None, None
+        return grad_table, grad_loc, grad_attention, None, None
 
 
 def table_gradient(grad_out: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor,
-                   spatial_shapes: list[tuple[int, int]], R: int, M: int) -> torch.Tensor:
+                   spatial_shapes: list[tuple[int, int]], R: int) -> torch.Tensor:
     """grad_table [R, D] of :class:`TapSum` (R = maps * M * S_pad rows) from grad_out [N, D]. A point's four
     taps are its top-left row and three fixed neighbours in its padded map, so the points are sorted once by
     top-left row (a CSR layout, a quarter of the taps), one ``embedding_bag`` per tap position sums grad_out's
     rows per top-left row, and each sum lands on the map shifted by its tap's offset."""
     D = grad_out.shape[1]
     pads = [(h + 3, w + 3) for h, w in spatial_shapes]
-    maps = R // (sum(h * w for h, w in pads) * M)
+    blocks = R // sum(h * w for h, w in pads)  # maps x heads
     corners = rows.view(-1, 4)[:, 0]  # [N * T / 4] each point's top-left row
     keys = corners.to(torch.int16) if R <= 2**15 else corners  # (radix sort: int16 keys take half the passes)
     order = torch.sort(keys).indices  # the points by top-left row
@@ -166,10 +166,10 @@ def table_gradient(grad_out: torch.Tensor, rows: torch.Tensor, weights: torch.Te
     bags = torch.div(order, rows.shape[1] // 4, rounding_mode="trunc").to(rows.dtype)  # each sorted point's (query, head)
     tap_weights = weights.view(-1, 4).index_select(0, order)  # [N * T / 4, 4] (y0x0, y0x1, y1x0, y1x1)
     sums = [F.embedding_bag(bags, grad_out, offsets, per_sample_weights=tap_weights[:, k].contiguous(), mode="sum",
-                            include_last_offset=True).view(maps * M, -1, D) for k in range(4)]  # [maps * M, S_pad, D]
+                            include_last_offset=True).view(blocks, -1, D) for k in range(4)]  # [maps * M, S_pad, D]
     grad, start = sums[0], 0
     for h, w in pads:  # cell (y, x) is tap (dy, dx) of the top-left cell (y - dy, x - dx); taps never leave the map
-        g, s01, s10, s11 = (s[:, start:start + h * w].view(maps * M, h, w, D) for s in (grad, *sums[1:]))
+        g, s01, s10, s11 = (s[:, start:start + h * w].view(blocks, h, w, D) for s in (grad, *sums[1:]))
         g[:, :, 1:].add_(s01[:, :, :-1])
         g[:, 1:].add_(s10[:, :-1])
         g[:, 1:, 1:].add_(s11[:, :-1, :-1])
