@@ -174,14 +174,15 @@ def stage_latency(preset: str, iters: int, variants: tuple[str, ...] = VARIANTS)
         "head_s": lambda m: m.plan(bev, cmd, m.waypoints),
         "forward_s": lambda m: m(batch),
     }
-    for stage, fn in stages.items():
-        def run(k):
-            with torch.inference_mode():
-                fn(models[k])
-        t = interleaved({k: (lambda k=k: run(k)) for k in models}, iters)
+    def run(stage, k):
+        with torch.inference_mode():
+            stages[stage](models[k])
+
+    for stage in stages:
+        t = interleaved({k: (lambda k=k: run(stage, k)) for k in models}, iters)
         out[stage] = {k: round(v, 4) for k, v in t.items()} | {
             f"speedup_{k}": round(t["reference"] / t[k], 2) for k in models if k != "reference"}
-    out["one_forward"] = {k: timed(lambda k=k: run(k)) for k in models}
+    out["one_forward"] = {k: timed(lambda k=k: run("forward_s", k)) for k in models}
     # one frame, no history
     out["max_abs_traj_diff_m"] = {k: float((plans["reference"] - p).abs().max()) for k, p in plans.items() if k != "reference"}
     return out

@@ -113,7 +113,7 @@ def test_auto_picks_gather_and_the_reference_while_tracing(monkeypatch):
 
 def test_a_nan_location_gives_nan_where_it_is_read_and_nothing_else():
     """Training stops on a non-finite loss: a NaN location must come out as NaN, not as an index error."""
-    value = torch.randn(1, 12, 1, 2, requires_grad=True)
+    value = torch.randn(1, 12, 1, 2)
     loc = torch.rand(1, 2, 1, 1, 2, 2)
     loc[0, 0, 0, 0, 1, 0] = float("nan")
     out = ms_deform_attn_gather(value, [(3, 4)], loc, torch.full((1, 2, 1, 1, 2), 0.5))
