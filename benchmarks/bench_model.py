@@ -8,10 +8,11 @@ variants measured in this run, interleaved so that drifts of the machine affect 
    path, forward and forward + backward (medians of at least 10 interleaved rounds: a round takes under a
    second), their max abs differences, and how far each is from the float64 result.
 2. Eval forward per stage (backbone, BEV encoder without and with a previous BEV, head) for each preset:
-   "reference" (grid_sample attention, BatchNorm as trained), "fast" (gather attention, BatchNorm folded,
-   channels-last) and "compiled" (fast, then the backbone and encoder through torch.compile with frozen
-   weights; its compile time is in warm_up_s), all under inference_mode; ``one_forward``: each variant's
-   seconds, minor page faults and system CPU seconds in one more forward.
+   "reference" (grid_sample attention, BatchNorm as trained), "direct" (gather attention, BatchNorm folded,
+   channels-last), "fast" (direct, plus the wide 3x3 stride-1 convolutions as Winograd F(4x4, 3x3): what
+   ``load_model`` gives on the CPU) and "compiled" (direct, then the backbone and encoder through
+   torch.compile with frozen weights; its compile time is in warm_up_s), all under inference_mode;
+   ``one_forward``: each variant's seconds, minor page faults and system CPU seconds in one more forward.
 3. Training step (forward + backward + AdamW) with cfc on and off, each with both attention paths; training
    samples/s at the tiny preset.
 4. ``malloc``: the fast eval forward and the (gather, cfc on) training step in two worker processes, one that
@@ -129,7 +130,7 @@ def nuscenes_batch(cfg, B: int = 1, Q: int = 1) -> dict:
     return batch
 
 
-VARIANTS = ("reference", "fast", "compiled")
+VARIANTS = ("reference", "direct", "fast", "compiled")
 
 
 def timed(fn) -> dict:
@@ -142,14 +143,15 @@ def timed(fn) -> dict:
 
 def variant(preset: str, name: str) -> EchoP:
     """The preset's model (seed 0): "reference" as echop ran it before (grid_sample attention, BatchNorm as
-    trained), "fast" as ``load_model`` prepares it for inference, "compiled" also ``torch.compile``d
-    (``EchoP.prepare_for_inference(compile=True)``)."""
+    trained), "fast" as ``load_model`` prepares it for inference on the CPU, "direct" the same with every
+    convolution direct (no Winograd), "compiled" ``torch.compile``d (``prepare_for_inference(compile=True)``,
+    direct convolutions)."""
     torch.manual_seed(0)
     model = EchoP(PRESETS[preset]()).eval()
     if name == "reference":
         model.encoder.set_attention_impl("reference")
     else:
-        model.prepare_for_inference(compile=name == "compiled")
+        model.prepare_for_inference(compile=name == "compiled", winograd=name == "fast")
     return model
 
 
@@ -182,6 +184,8 @@ def stage_latency(preset: str, iters: int, variants: tuple[str, ...] = VARIANTS)
         t = interleaved({k: (lambda k=k: run(stage, k)) for k in models}, iters)
         out[stage] = {k: round(v, 4) for k, v in t.items()} | {
             f"speedup_{k}": round(t["reference"] / t[k], 2) for k in models if k != "reference"}
+        if {"direct", "fast"} <= models.keys():  # what Winograd adds
+            out[stage]["fast_over_direct"] = round(t["direct"] / t["fast"], 3)
     out["one_forward"] = {k: timed(lambda k=k: run("forward_s", k)) for k in models}
     # one frame, no history
     out["max_abs_traj_diff_m"] = {k: float((plans["reference"] - p).abs().max()) for k, p in plans.items() if k != "reference"}

@@ -135,11 +135,12 @@ def _load_weights_file(path: Path) -> tuple[dict, dict]:
 
 
 def load_model(checkpoint: str | Path, weights: str = "ema", inference: bool = True,
-               compile: bool = False) -> tuple[nn.Module, TrainConfig]:
-    """A model in eval mode and its config, from a training checkpoint (its EMA ``"ema"`` or raw ``"raw"``
-    weights) or from a ``.safetensors`` weights file (the weights it holds; ``weights`` is ignored).
-    ``inference``: prepared for inference only (a camera model's BatchNorm folded, channels-last backbone;
-    ``EchoP.prepare_for_inference``, which also compiles it with ``compile``); False keeps it as trained."""
+               compile: bool = False, device: str | torch.device = "cpu") -> tuple[nn.Module, TrainConfig]:
+    """A model in eval mode on ``device`` and its config, from a training checkpoint (its EMA ``"ema"`` or raw
+    ``"raw"`` weights) or from a ``.safetensors`` weights file (the weights it holds; ``weights`` is ignored).
+    ``inference``: prepared for inference only on that device (a camera model's BatchNorm folded,
+    channels-last backbone, Winograd convolutions on the CPU; ``EchoP.prepare_for_inference``, which also
+    compiles it with ``compile``); False keeps it as trained."""
     path = Path(checkpoint)
     if path.suffix == WEIGHTS_SUFFIX:
         if not path.is_file():
@@ -154,7 +155,7 @@ def load_model(checkpoint: str | Path, weights: str = "ema", inference: bool = T
         model.load_state_dict(tensors)
     except RuntimeError as e:
         raise CheckpointError(f"{path} does not match the model its config describes ({str(e).splitlines()[0]})") from None
-    model.eval()
+    model.eval().to(device)
     if inference and hasattr(model, "prepare_for_inference"):
         model.prepare_for_inference(compile=compile)
     return model, cfg

@@ -74,12 +74,13 @@ def example_inputs(model: EchoP) -> tuple[torch.Tensor, ...]:
 
 
 def load_for_export(checkpoint: str, weights: str = "ema") -> tuple[EchoP, TrainConfig]:
-    """The camera model of ``checkpoint``, prepared for inference, and its training config."""
-    model, cfg = load_model(checkpoint, weights)
+    """The camera model of ``checkpoint``, prepared for inference with its convolutions kept as convolutions
+    (no Winograd: an ONNX runtime picks its own convolution algorithms), and its training config."""
+    model, cfg = load_model(checkpoint, weights, inference=False)
     if not isinstance(model, EchoP):
         raise ExportError(f"{checkpoint} holds a {type(model).__name__}, not a camera model (EchoP/SSR): only those "
                           f"are exported")
-    return model, cfg
+    return model.prepare_for_inference(winograd=False), cfg
 
 
 def export(model: EchoP, out: str, fmt: str = "onnx", opset: int = 18) -> Path:

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from echop.model.echop import REVERSED_COMMAND, EchoP, build, paper, tiny
+from echop.model.winograd import WinogradConv2d
 
 
 def make_batch(cfg, B=2, Q=3, seed=0):
@@ -79,6 +80,7 @@ def test_prepared_for_inference_plans_the_same_and_refuses_to_train():
         model.prepare_for_inference()
         after = model(batch)["trajs"]
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
+    assert any(isinstance(m, WinogradConv2d) for m in model.backbone.modules())  # on the CPU, by default
     torch.testing.assert_close(after, before, atol=1e-4, rtol=0)
     with pytest.raises(RuntimeError, match="prepared for inference"):
         model.train()

@@ -133,8 +133,8 @@ class EchoPAgent(AutonomousAgent):
         self.planner = self.options.get("planner", "model")
         import torch
 
-        self.model, self.cfg = load_model(ckpt, self.options.get("weights", "ema"))
-        self.model.eval().to("cuda" if torch.cuda.is_available() else "cpu")
+        self.model, self.cfg = load_model(ckpt, self.options.get("weights", "ema"),
+                                          device="cuda" if torch.cuda.is_available() else "cpu")
         self.pid = PIDController(PIDConfig(speed_cap=self.options.get("speed_cap")))
         self.calibrations = camera_calibrations()
         self.step, self.initialized, self.geo, self.route_planner = -1, False, None, None

@@ -14,6 +14,8 @@ import torchvision
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
+from .winograd import use_winograd
+
 C5_CHANNELS = {18: 512, 34: 512, 50: 2048, 101: 2048}
 
 
@@ -64,10 +66,12 @@ class Backbone(nn.Module):
                     p.requires_grad_(False)
         self.inference_only, self.channels_last = False, False
 
-    def prepare_for_inference(self, channels_last: bool = True) -> None:
+    def prepare_for_inference(self, channels_last: bool = True, winograd: bool = False) -> None:
         """Inference only, in place: fold every (frozen) BatchNorm into the convolution before it and, with
-        ``channels_last``, keep the activations NHWC, the layout oneDNN's convolutions run fastest in. The
-        outputs equal the unfolded backbone's to float rounding; its state dict no longer loads into it."""
+        ``channels_last``, keep the activations NHWC, the layout oneDNN's convolutions run fastest in; with
+        ``winograd``, the 3x3 stride-1 convolutions of 128 channels or more run as Winograd F(4x4, 3x3)
+        (``winograd.py``; for the CPU). The outputs equal the unfolded backbone's to float rounding; its state
+        dict no longer loads into it."""
         self.eval()
         for module in self.modules():
             pairs = [(f"conv{k}", f"bn{k}") for k in (1, 2, 3)]
@@ -78,6 +82,8 @@ class Backbone(nn.Module):
                 if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
                     setattr(module, conv_name, fuse_conv_bn_eval(conv, bn))
                     setattr(module, bn_name, nn.Identity())
+        if winograd:
+            use_winograd(self)
         if channels_last:
             self.to(memory_format=torch.channels_last)
         self.inference_only, self.channels_last = True, channels_last

@@ -199,9 +199,12 @@ class EchoP(nn.Module):
         cur = (self.echo_world or self.world)(echo_s, select_command(echo_trajs, rev), original=fut)
         return ((cur - bev) ** 2).mean(dim=(1, 2))
 
-    def prepare_for_inference(self, compile: bool = False) -> EchoP:
+    def prepare_for_inference(self, compile: bool = False, winograd: bool | None = None) -> EchoP:
         """Inference only, in place: BatchNorm folded into the backbone's convolutions, channels-last
-        activations (``Backbone.prepare_for_inference``); plans equal the trained model's to float rounding.
+        activations and, with ``winograd``, its wide 3x3 stride-1 convolutions as Winograd F(4x4, 3x3)
+        (``Backbone.prepare_for_inference``); plans equal the trained model's to float rounding. ``winograd``
+        None: on where the model's weights are on the CPU and it is not compiled (on a GPU, cuDNN picks its
+        own algorithms; inductor does not keep the strided views its tiles are read through).
         Deformable attention picks its fast path by itself.
 
         ``compile``: the backbone and the BEV encoder also go through ``torch.compile`` (inductor) with their
@@ -210,7 +213,12 @@ class EchoP(nn.Module):
         2 CPU threads; it needs a C++ compiler) is spread over many frames; ``benchmarks.bench_model``
         measures both. Frozen weights: never change the weights of a compiled model."""
         self.eval()
-        self.backbone.prepare_for_inference()
+        if winograd is None:
+            winograd = next(self.backbone.parameters()).device.type == "cpu" and not compile
+        elif winograd and compile:
+            raise ValueError("prepare_for_inference: winograd and compile do not go together (inductor does not "
+                             "keep the strided views the Winograd tiles are read through); pick one")
+        self.backbone.prepare_for_inference(winograd=winograd)
         if compile:
             for module in (self.backbone, self.encoder):
                 module.compile(options={"freezing": True})
