@@ -1,5 +1,6 @@
 """Model speed on the CPU (2 threads, batch 1); prints JSON, asserts nothing. Every ratio compares two
-variants measured in this run, interleaved so that drifts of the machine affect both alike.
+variants measured in this run, interleaved so that drifts of the machine affect both alike: a ratio is the
+median over rounds of the two variants' times in the same round.
 
     python -m benchmarks.bench_model [--presets tiny paper] [--iters 3] [--skip-train-paper]
     python -m benchmarks.bench_model --presets      # the kernels only
@@ -41,8 +42,21 @@ from echop.runtime import keep_freed_memory
 from tests.test_model import make_batch
 
 
-def interleaved(fns: dict, iters: int) -> dict:
-    """Median seconds per call of each function, calls interleaved round by round (the first round warms up)."""
+class Rounds(dict):
+    """Median seconds per call of each function (the dict's values), with the rounds behind them."""
+
+    def __init__(self, rounds: dict[str, list[float]]):
+        super().__init__({k: statistics.median(v) for k, v in rounds.items()})
+        self.rounds = rounds
+
+    def ratio(self, slow, fast) -> float:
+        """The median over rounds of ``slow``'s seconds over ``fast``'s in the same round: a drift of the
+        machine between rounds cancels, where a ratio of medians would mix rounds of different speed."""
+        return statistics.median(a / b for a, b in zip(self.rounds[slow], self.rounds[fast]))
+
+
+def interleaved(fns: dict, iters: int) -> Rounds:
+    """Each function timed once per round, round after round (the first round warms up)."""
     times = {k: [] for k in fns}
     for r in range(iters + 1):
         for k, fn in fns.items():
@@ -50,7 +64,7 @@ def interleaved(fns: dict, iters: int) -> dict:
             fn()
             if r:
                 times[k].append(time.perf_counter() - t0)
-    return {k: statistics.median(v) for k, v in times.items()}
+    return Rounds(times)
 
 
 # ---------------------------------------------------------------------------------------------- kernels
@@ -104,8 +118,8 @@ def kernel_timing(name: str, iters: int) -> dict:
     off = {impl: {k: float((x.detach().double() - y).abs().max()) for k, x, y in zip(names, r, [t.detach() for t in exact])}
            for impl, r in (("gather", a), ("reference", b))}
     return {"shapes": KERNEL_SHAPES[name],
-            "forward_s": {k: round(v, 4) for k, v in fwd.items()}, "forward_speedup": round(fwd["reference"] / fwd["gather"], 2),
-            "fwd_bwd_s": {k: round(v, 4) for k, v in both.items()}, "fwd_bwd_speedup": round(both["reference"] / both["gather"], 2),
+            "forward_s": {k: round(v, 4) for k, v in fwd.items()}, "forward_speedup": round(fwd.ratio("reference", "gather"), 2),
+            "fwd_bwd_s": {k: round(v, 4) for k, v in both.items()}, "fwd_bwd_speedup": round(both.ratio("reference", "gather"), 2),
             "max_abs_diff": diffs, "max_abs_of_reference": scale, "max_abs_diff_from_float64": off}
 
 
@@ -183,9 +197,9 @@ def stage_latency(preset: str, iters: int, variants: tuple[str, ...] = VARIANTS)
     for stage in stages:
         t = interleaved({k: (lambda k=k: run(stage, k)) for k in models}, iters)
         out[stage] = {k: round(v, 4) for k, v in t.items()} | {
-            f"speedup_{k}": round(t["reference"] / t[k], 2) for k in models if k != "reference"}
+            f"speedup_{k}": round(t.ratio("reference", k), 2) for k in models if k != "reference"}
         if {"direct", "fast"} <= models.keys():  # what Winograd adds
-            out[stage]["fast_over_direct"] = round(t["direct"] / t["fast"], 3)
+            out[stage]["fast_over_direct"] = round(t.ratio("direct", "fast"), 3)
     out["one_forward"] = {k: timed(lambda k=k: run("forward_s", k)) for k in models}
     # one frame, no history
     out["max_abs_traj_diff_m"] = {k: float((plans["reference"] - p).abs().max()) for k, p in plans.items() if k != "reference"}
@@ -215,9 +229,9 @@ def train_steps(preset: str, iters: int) -> dict:
     t = interleaved(steps, iters)
     name = lambda cfc, impl: f"cfc_{'on' if cfc else 'off'}_{impl}_s"
     return {name(*k): round(v, 3) for k, v in t.items()} | {
-        "cfc_on_over_off": round(t[True, "gather"] / t[False, "gather"], 3),
+        "cfc_on_over_off": round(t.ratio((True, "gather"), (False, "gather")), 3),
         "samples_per_s_cfc_on": {impl: round(1 / t[True, impl], 2) for impl in ("reference", "gather")},
-        "gather_speedup_cfc_on": round(t[True, "reference"] / t[True, "gather"], 2)}
+        "gather_speedup_cfc_on": round(t.ratio((True, "reference"), (True, "gather")), 2)}
 
 
 # ---------------------------------------------------------------------------------------------- malloc
