@@ -71,3 +71,13 @@ def test_use_winograd_replaces_the_wide_eligible_convolutions_at_any_depth():
     assert use_winograd(seq) == 2
     assert isinstance(seq[0], WinogradConv2d) and isinstance(seq[2][0], WinogradConv2d)
     assert type(seq[3]) is nn.Conv2d and type(seq[4]) is nn.Conv2d  # too narrow; strided
+
+
+def test_model_uses_winograd_on_the_cpu_unless_compiled_or_told_not_to():
+    from echop.model.echop import build
+
+    count = lambda model: sum(isinstance(m, WinogradConv2d) for m in model.modules())
+    assert count(build("tiny").prepare_for_inference()) == 10  # on the CPU by default
+    assert count(build("tiny").prepare_for_inference(winograd=False)) == 0
+    with pytest.raises(ValueError, match="winograd and compile"):
+        build("tiny").prepare_for_inference(compile=True, winograd=True)
