@@ -7,7 +7,8 @@ median over rounds of the two variants' times in the same round.
 
 1. Deformable attention alone at the paper's TSA and SCA shapes: the grid_sample reference against the gather
    path, forward and forward + backward (medians of at least 10 interleaved rounds: a round takes under a
-   second), their max abs differences, and how far each is from the float64 result.
+   second), their max abs differences, and how far each is from the float64 result. Then the backbone's
+   3x3 stride-1 convolutions at the presets' shapes: oneDNN's direct kernel against Winograd F(4x4, 3x3).
 2. Eval forward per stage (backbone, BEV encoder without and with a previous BEV, head) for each preset:
    "reference" (grid_sample attention, BatchNorm as trained), "direct" (gather attention, BatchNorm folded,
    channels-last), "fast" (direct, plus the wide 3x3 stride-1 convolutions as Winograd F(4x4, 3x3): what
@@ -33,10 +34,12 @@ from dataclasses import replace
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from echop.data.infos import CAMERAS
 from echop.model.deformable_attention import ms_deform_attn_gather, ms_deform_attn_reference
 from echop.model.echop import PRESETS, EchoP
+from echop.model.winograd import WinogradConv2d
 from echop.runtime import keep_freed_memory
 
 from tests.test_model import make_batch
@@ -121,6 +124,32 @@ def kernel_timing(name: str, iters: int) -> dict:
             "forward_s": {k: round(v, 4) for k, v in fwd.items()}, "forward_speedup": round(fwd.ratio("reference", "gather"), 2),
             "fwd_bwd_s": {k: round(v, 4) for k, v in both.items()}, "fwd_bwd_speedup": round(both.ratio("reference", "gather"), 2),
             "max_abs_diff": diffs, "max_abs_of_reference": scale, "max_abs_diff_from_float64": off}
+
+
+# ResNet's 3x3 stride-1 convolutions at the presets' map sizes (6 cameras): (channels, H, W).
+CONV_SHAPES = {"paper": [(64, 96, 160), (128, 48, 80), (256, 24, 40), (512, 12, 20)],
+               "tiny": [(128, 8, 16), (256, 4, 8), (512, 2, 4)]}
+
+
+def conv_timing(iters: int) -> list[dict]:
+    """oneDNN's direct convolution (channels-last, the fast backbone's layout) against Winograd F(4x4, 3x3)
+    alone at each shape of ``CONV_SHAPES``, whether or not ``use_winograd`` would swap it (64 channels: not),
+    and Winograd's distance from the float64 convolution."""
+    out = []
+    g = torch.Generator().manual_seed(0)
+    for preset, shapes in CONV_SHAPES.items():
+        for C, H, W in shapes:
+            conv = torch.nn.Conv2d(C, C, 3, padding=1)
+            x = torch.randn(6, C, H, W, generator=g).contiguous(memory_format=torch.channels_last)
+            with torch.no_grad():
+                wino, direct = WinogradConv2d(conv), conv.to(memory_format=torch.channels_last)
+                t = interleaved({"direct": lambda: direct(x), "winograd": lambda: wino(x)}, iters)
+                exact = F.conv2d(x.double(), conv.weight.double(), conv.bias.double(), padding=1)
+                err = {k: float((f(x).double() - exact).abs().max()) for k, f in (("direct", direct), ("winograd", wino))}
+            out.append({"preset": preset, "channels": C, "map": [H, W], **{f"{k}_s": round(v, 5) for k, v in t.items()},
+                        "winograd_speedup": round(t.ratio("direct", "winograd"), 2),
+                        "max_abs_diff_from_float64": err, "max_abs_of_output": float(exact.abs().max())})
+    return out
 
 
 # ---------------------------------------------------------------------------------------------- model
@@ -290,6 +319,8 @@ def main() -> None:
     for name in KERNEL_SHAPES:
         out["kernels"][name] = kernel_timing(name, max(args.iters, 10))
         print(json.dumps({name: out["kernels"][name]}), flush=True)
+    out["kernels"]["winograd"] = conv_timing(max(args.iters, 10))
+    print(json.dumps({"winograd": out["kernels"]["winograd"]}), flush=True)
     for preset in args.presets:
         out["eval_forward"][preset] = stage_latency(preset, args.iters)
         print(json.dumps({preset: out["eval_forward"][preset]}), flush=True)

@@ -13,13 +13,14 @@ AVX-512 CPUs and PyTorch asks it for direct convolution, so the algorithm is wri
 each of the two input transforms is one batched matrix product over tiles read as the rows of a strided
 view (no unfold), the 36 products are one ``bmm`` and the output transform two more matrix products.
 
-Measured alone against oneDNN's direct convolution (channels-last, 6 maps, 2 threads, 2026-12-18; the
-paper preset's ResNet-50 shapes): 128 channels at 48x80 29.6 vs 42.6 ms (x1.44), 256 at 24x40 18.4 vs 37.6
-(x2.04), 512 at 12x20 20.0 vs 50.8 (x2.55), but 64 at 96x160 52.0 vs 38.9 (x0.75: the transforms' memory
-traffic outweighs the GEMM work it saves at 64 channels), hence ``MIN_CHANNELS``. The tiny preset's ResNet-18
-shapes: x1.44 and x1.34 at 128 and 256 channels, x0.84 at 512 channels on a 2x4 map (one tile, half of it
-padding). Its float32 error is about 1e-5 of the output's scale, a few times the direct convolution's;
-``tests/test_winograd.py`` bounds it against float64.
+Measured alone against oneDNN's direct convolution (channels-last, 6 maps, 2 threads; ``python -m
+benchmarks.bench_model --presets`` prints it, two runs on 2026-12-18) at the paper preset's ResNet-50
+shapes: 128 channels at 48x80 x1.38 / x1.38, 256 at 24x40 x1.81 / x2.02, 512 at 12x20 x2.47 / x2.31, but 64
+at 96x160 x0.90 / x0.83 (the transforms' memory traffic outweighs the GEMM work they save at 64 channels),
+hence ``MIN_CHANNELS``; the tiny preset's ResNet-18 shapes x1.15 / x1.16 (128 at 8x16), x1.63 / x1.39 (256
+at 4x8) and x1.05 / x0.91 (512 at 2x4: one tile, half of it padding). Its float32 error, 2-3e-5 there on
+outputs of about 3, is 3-7 times the direct convolution's; ``tests/test_winograd.py`` bounds it against
+float64.
 """
 
 from __future__ import annotations
