@@ -262,7 +262,7 @@ def test_tsa_heads_sample_their_own_directions_in_both_queue_frames():
 
     heads, points = 4, 2
     tsa = TemporalSelfAttention(dim=16, heads=heads, points=points, dropout=0.0)
-    off, w = tsa.sampling(torch.randn(1, 5, 32))  # [1, 5, 2, M, 1, P, 2]
+    off, w = tsa.sampling(torch.randn(1, 5, 16), torch.randn(1, 5, 16), torch.randn(1, 5, 16))  # [1, 5, 2, M, 1, P, 2]
     expected = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])  # angle m * 90 deg, max-normalised
     for frame in range(2):
         for p in range(points):
@@ -294,6 +294,70 @@ def test_tsa_value_is_the_layer0_query_when_a_previous_bev_exists():
         value = seen["value"][0]  # [HW, C]
         torch.testing.assert_close(value, seen["input"][0])
         assert not torch.allclose(value, first[0])
+
+
+def random_tsa(dim: int = 16, heads: int = 2, points: int = 2, shift_both: bool = True):
+    """A TSA whose offsets and weights are not their initial ones (the weights start at zero: uniform points)."""
+    from echop.model.bev_encoder import TemporalSelfAttention
+
+    tsa = TemporalSelfAttention(dim=dim, heads=heads, points=points, dropout=0.0, shift_both=shift_both).eval()
+    with torch.no_grad():
+        for lin in (tsa.offsets, tsa.weights):
+            lin.weight.normal_(0, 0.3), lin.bias.normal_(0, 0.5)
+    return tsa
+
+
+def test_without_a_previous_bev_tsa_is_the_queue_of_the_query_twice():
+    """No previous BEV: TSA reads one value map with the 2P points of both queue frames, which is BEVFormer's
+    two-frame queue [query, query] (value projected twice, two levels) to rounding."""
+    torch.manual_seed(0)
+    tsa, (H, W) = random_tsa(), (4, 5)
+    query, pos = torch.randn(2, H * W, 16), torch.randn(2, H * W, 16)
+    i, j = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    ref = torch.stack([(j.flatten() + 0.5) / W, (i.flatten() + 0.5) / H], -1)
+    shift = torch.tensor([[0.1, -0.05], [0.0, 0.2]])
+    with torch.no_grad():
+        one_map = tsa(query, pos, None, ref, shift, (H, W), query)
+        queue = tsa(query, pos, query, ref, shift, (H, W), query)
+    torch.testing.assert_close(one_map, queue, atol=1e-6, rtol=0)
+    assert (one_map - query).abs().max() > 0.1  # the attention adds something
+
+
+def test_softmax_over_points_is_the_softmax_of_the_last_dimension():
+    from echop.model.bev_encoder import softmax_over_points
+
+    logits = torch.randn(2, 7, 3, 2, 1, 24)[..., 4:]  # a strided slice, as the folded TSA's logits are
+    out = softmax_over_points(logits)
+    assert out.shape == logits.shape
+    torch.testing.assert_close(out, logits.softmax(-1), atol=1e-7, rtol=0)
+
+
+def test_prepared_encoder_folds_the_positional_embedding_and_encodes_the_same():
+    """BEVEncoder.prepare_for_inference: each TSA computes its sampling layers' share of the positional
+    embedding once; the BEV is the unprepared encoder's without, with and with a partial previous BEV."""
+    import copy
+
+    torch.manual_seed(0)
+    model = build("tiny").eval()
+    enc = model.encoder
+    with torch.no_grad():
+        for layer in enc.layers:
+            for lin in (layer.tsa.offsets, layer.tsa.weights):
+                lin.weight.normal_(0, 0.05), lin.bias.normal_(0, 0.5)
+    prepared = copy.deepcopy(enc)
+    prepared.prepare_for_inference()
+    assert all(layer.tsa.folded for layer in prepared.layers) and not enc.layers[0].tsa.folded
+    batch = make_batch(model.cfg, B=2, Q=1)
+    img, l2i, can = batch["img"][:, -1], batch["lidar2img"][:, -1], batch["can_bus"][:, -1]
+    with torch.no_grad():
+        feats = model.backbone(img)
+        prev = torch.randn(2, enc.bev_h * enc.bev_w, enc.dim)
+        for p, valid in ((None, None), (prev, None), (prev, torch.tensor([True, False]))):
+            before = enc(feats, l2i, can, img.shape[-2:], p, valid)
+            after = prepared(feats, l2i, can, img.shape[-2:], p, valid)
+            torch.testing.assert_close(after, before, atol=1e-5, rtol=0)
+        with_prev = enc(feats, l2i, can, img.shape[-2:], prev)
+    assert (with_prev - before).abs().max() > 1e-3  # the history reaches the BEV: the cases differ
 
 
 def test_the_echo_pass_plans_with_the_reversed_command_from_the_predicted_future():

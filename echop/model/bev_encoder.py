@@ -15,6 +15,16 @@ from torch import nn
 from .deformable_attention import IMPLEMENTATIONS, exporting, ms_deform_attn, ms_deform_attn_gather
 
 
+def softmax_over_points(logits: torch.Tensor) -> torch.Tensor:
+    """logits [B, Q, *groups, P] -> ``logits.softmax(-1)``, the weights of each group's points, computed over the
+    transposed view [B, Q, P, groups]: PyTorch's softmax over the last dimension is slow for a few (4 or 8)
+    entries, over an outer one it vectorises across the groups (at TSA's shape, 10 k queries x 16 groups x 4
+    points: 8 ms against 1 ms). The result is a view of that (not contiguous)."""
+    shape = logits.shape
+    grouped = logits.reshape(shape[0], shape[1], -1, shape[-1]).transpose(-1, -2)  # [B, Q, P, groups]
+    return grouped.softmax(-2).transpose(-1, -2).view(shape)
+
+
 def _init_offsets(linear: nn.Linear, heads: int, groups: int, points: int) -> None:
     """Deformable-DETR init: each head samples along its own direction, farther for later points."""
     nn.init.zeros_(linear.weight)
@@ -52,15 +62,42 @@ class TemporalSelfAttention(DeformableProjections):
     def __init__(self, dim: int, heads: int, points: int, dropout: float, shift_both: bool = True):
         super().__init__(2 * dim, dim, heads, 2, points, dropout)  # offsets per queue frame(2) x heads x points
         self.shift_both = shift_both
+        self.folded = False  # fold_positional
 
-    def sampling(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """q: [B, HW, 2C] -> offsets [B, HW, 2, M, 1, P, 2] (in cells) and weights [B, HW, 2, M, 1, P], queue
-        frame first. The linear layers hold BEVFormer's layout [heads, queue, points], the one _init_offsets
-        writes, so that at initialisation every head looks its own way in both frames."""
-        B, HW, _ = q.shape
+    def fold_positional(self, pos: torch.Tensor) -> None:
+        """Inference, in place (weights frozen from here on, as BatchNorm folding freezes the backbone's):
+        offsets and weights, both linear in q = [prev, query + pos], become
+        prev W_prev^T + query W_query^T + (pos W_query^T + bias), with the bracket computed once for the
+        fixed positional embedding ``pos`` [HW, C], and without a previous BEV (prev = query)
+        query (W_prev + W_query)^T + the bracket: a matmul over C inputs instead of 2C, no concatenation."""
+        C = pos.shape[1]
+        weight = torch.cat([self.offsets.weight, self.weights.weight]).detach()  # [M*2*P*3, 2C]
+        bias = torch.cat([self.offsets.bias, self.weights.bias]).detach()
+        w_prev, w_query = weight[:, :C], weight[:, C:]
+        self.register_buffer("w_prev_t", w_prev.t().contiguous(), persistent=False)  # [C, M*2*P*3]
+        self.register_buffer("w_query_t", w_query.t().contiguous(), persistent=False)
+        self.register_buffer("w_sum_t", (w_prev + w_query).t().contiguous(), persistent=False)
+        self.register_buffer("pos_term", torch.addmm(bias, pos.detach(), w_query.t()), persistent=False)  # [HW, M*2*P*3]
+        self.folded = True
+
+    def sampling(self, prev: torch.Tensor | None, query: torch.Tensor, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The linear layers on q = [prev, query + pos] [B, HW, 2C] (prev None: the query stands in) ->
+        offsets [B, HW, 2, M, 1, P, 2] (in cells) and weights [B, HW, 2, M, 1, P], queue frame first. The
+        linear layers hold BEVFormer's layout [heads, queue, points], the one _init_offsets writes, so that at
+        initialisation every head looks its own way in both frames."""
+        B, HW, C = query.shape
         M, P = self.heads, self.points
-        off = self.offsets(q).view(B, HW, M, 2, 1, P, 2).transpose(2, 3)
-        w = self.weights(q).view(B, HW, M, 2, 1, P).softmax(-1).transpose(2, 3)
+        if not self.folded:
+            q = torch.cat([query if prev is None else prev, query + pos], -1)  # [B, HW, 2C]
+            off, logits = self.offsets(q), self.weights(q)
+        else:
+            y = torch.matmul(query, self.w_sum_t) if prev is None else torch.matmul(prev, self.w_prev_t)
+            if prev is not None:
+                y.view(B * HW, -1).addmm_(query.reshape(B * HW, C), self.w_query_t)
+            y += self.pos_term  # [B, HW, M*2*P*3]
+            off, logits = y[..., :M * 2 * P * 2], y[..., M * 2 * P * 2:]
+        off = off.view(B, HW, M, 2, 1, P, 2).transpose(2, 3)
+        w = softmax_over_points(logits.view(B, HW, M, 2, 1, P)).transpose(2, 3)
         return off, w
 
     def forward(self, query: torch.Tensor, pos: torch.Tensor, prev_bev: torch.Tensor | None, ref: torch.Tensor,
@@ -80,23 +117,24 @@ class TemporalSelfAttention(DeformableProjections):
             has_prev = query.new_ones(B, 1) if prev_valid is None else prev_valid[:, None].to(query.dtype)  # [B, 1]
             keep = has_prev[:, :, None] > 0  # [B, 1, 1]
             prev, current = torch.where(keep, prev_bev, query), torch.where(keep, first_query, query)
-        q = torch.cat([prev, query + pos], -1)  # [B, HW, 2C]
         M = self.heads
-        off, w = self.sampling(q)
-        # The two queue frames are the two "levels" of one deformable attention, each point weighted by half:
-        # the sum over levels is BEVFormer's mean over the queue.
-        if prev_bev is None:  # both frames are the query: project it once
-            value = self.value_proj(query)[:, None].expand(B, 2, HW, C).reshape(B, 2 * HW, M, C // M)  # [B, 2HW, M, D]
-        else:
-            value = self.value_proj(torch.stack([prev, current], 1)).view(B, 2 * HW, M, C // M)
+        off, w = self.sampling(None if prev_bev is None else prev, query, pos)
         H, W = shape
         if self.shift_both:  # BEVFormer/SSR as released: both halves, even without a previous BEV (spec 12)
             refs = (ref + shift[:, None])[:, None].expand(B, 2, HW, 2)
         else:  # only the previous BEV moved with the ego
             refs = torch.stack([ref.expand(B, HW, 2) + (shift * has_prev)[:, None], ref.expand(B, HW, 2)], 1)
         loc = refs.transpose(1, 2)[:, :, :, None, None, :] + off[:, :, :, :, 0] / query.new_tensor([W, H])  # [B, HW, 2, M, P, 2]
-        out = ms_deform_attn(value, [shape, shape], loc.transpose(2, 3), 0.5 * w[:, :, :, :, 0].transpose(2, 3),
-                             self.attn_impl)  # [B, HW, C]
+        loc, w = loc.transpose(2, 3), 0.5 * w[:, :, :, :, 0].transpose(2, 3)  # [B, HW, M, 2, P, 2], [B, HW, M, 2, P]
+        # The two queue frames are the two "levels" of one deformable attention, each point weighted by half:
+        # the sum over levels is BEVFormer's mean over the queue.
+        if prev_bev is None:  # both frames are the query: one map, read by the 2P points of both frames
+            value = self.value_proj(query).view(B, HW, M, C // M)  # [B, HW, M, D]
+            out = ms_deform_attn(value, [shape], loc.reshape(B, HW, M, 1, 2 * self.points, 2),
+                                 w.reshape(B, HW, M, 1, 2 * self.points), self.attn_impl)  # [B, HW, C]
+        else:
+            value = self.value_proj(torch.stack([prev, current], 1)).view(B, 2 * HW, M, C // M)  # [B, 2HW, M, D]
+            out = ms_deform_attn(value, [shape, shape], loc, w, self.attn_impl)
         return query + self.dropout(self.output_proj(out))
 
 
@@ -132,7 +170,7 @@ class SpatialCrossAttention(DeformableProjections):
         r = torch.gather(ref_cam, 2, order[..., None, None].expand(B, N, L, Z, 2))  # [B, N, L, Z, 2]
         off = self.offsets(q).view(B, N, L, M, 1, P // Z, Z, 2) / query.new_tensor([Wf, Hf])
         loc = (r[:, :, :, None, None, None] + off).view(B * N, L, M, 1, P, 2)
-        w = self.weights(q).view(B, N, L, M, 1, P).softmax(-1).view(B * N, L, M, 1, P)
+        w = softmax_over_points(self.weights(q).view(B * N, L, M, 1, P))
         out = ms_deform_attn(value, [(Hf, Wf)], loc, w, self.attn_impl).view(B, N, L, C) * valid[..., None]
         cells = (torch.arange(B, device=query.device)[:, None, None] * HW + order).flatten()  # [B*N*L] of B*HW
         slots = out.new_zeros(B * HW, C).index_add_(0, cells, out.flatten(0, 2)).view(B, HW, C)
@@ -148,9 +186,10 @@ class SpatialCrossAttention(DeformableProjections):
         N, M, P, Z = visible.shape[1], self.heads, self.points, self.num_z
         b, n, cell = visible.nonzero(as_tuple=True)  # [K] pairs
         q = query[b, cell]  # [K, C]
-        off = self.offsets(q).view(-1, M, 1, P // Z, Z, 2) / query.new_tensor([hw[1], hw[0]])
-        loc = (ref_cam[b, n, cell][:, None, None, None] + off).reshape(1, -1, M, 1, P, 2)
-        w = self.weights(q).view(1, -1, M, 1, P).softmax(-1)
+        off = self.offsets(q).view(-1, M, 1, P // Z, Z, 2)  # [K, M, 1, P/Z, Z, 2] in feature-map cells
+        # normalised, around each pillar's points (in place, no gradients here: the layout stays contiguous)
+        loc = off.div_(off.new_tensor([hw[1], hw[0]])).add_(ref_cam[b, n, cell][:, None, None, None]).view(1, -1, M, 1, P, 2)
+        w = softmax_over_points(self.weights(q).view(1, -1, M, 1, P))
         out = ms_deform_attn_gather(value, [hw], loc, w, value_index=(b * N + n)[None])[0]  # [K, C]
         slots = out.new_zeros(B * HW, C).index_add_(0, b * HW + cell, out).view(B, HW, C)
         return slots / visible.sum(1).clamp(min=1)[..., None]
@@ -197,6 +236,14 @@ class BEVEncoder(nn.Module):
                                                  shift_both) for _ in range(layers))
         i, j = torch.meshgrid(torch.arange(bev_h), torch.arange(bev_w), indexing="ij")
         self.register_buffer("ref_2d", torch.stack([(j.flatten() + 0.5) / bev_w, (i.flatten() + 0.5) / bev_h], -1), persistent=False)
+
+    def prepare_for_inference(self) -> None:
+        """Inference only, in place: every TSA's sampling layers take their share of the positional embedding
+        once (:meth:`TemporalSelfAttention.fold_positional`); outputs equal to float rounding."""
+        with torch.no_grad():
+            pos = self.positional()
+            for layer in self.layers:
+                layer.tsa.fold_positional(pos)
 
     def set_attention_impl(self, impl: str) -> None:
         """The deformable-attention formulation of every TSA and SCA ("auto", "gather" or "reference"); the

@@ -202,8 +202,9 @@ class EchoP(nn.Module):
     def prepare_for_inference(self, compile: bool = False, winograd: bool | None = None) -> EchoP:
         """Inference only, in place: BatchNorm folded into the backbone's convolutions, channels-last
         activations and, with ``winograd``, its wide 3x3 stride-1 convolutions as Winograd F(4x4, 3x3)
-        (``Backbone.prepare_for_inference``); plans equal the trained model's to float rounding. ``winograd``
-        None: on where the model's weights are on the CPU and it is not compiled (on a GPU, cuDNN picks its
+        (``Backbone.prepare_for_inference``), the BEV encoder's temporal self-attention with its share of the
+        positional embedding computed once (``BEVEncoder.prepare_for_inference``); plans equal the trained
+        model's to float rounding. ``winograd`` None: on where the model's weights are on the CPU and it is not compiled (on a GPU, cuDNN picks its
         own algorithms; inductor does not keep the strided views its tiles are read through).
         Deformable attention picks its fast path by itself.
 
@@ -219,6 +220,7 @@ class EchoP(nn.Module):
             raise ValueError("prepare_for_inference: winograd and compile do not go together (inductor does not "
                              "keep the strided views the Winograd tiles are read through); pick one")
         self.backbone.prepare_for_inference(winograd=winograd)
+        self.encoder.prepare_for_inference()
         if compile:
             for module in (self.backbone, self.encoder):
                 module.compile(options={"freezing": True})
