@@ -204,8 +204,9 @@ class EchoP(nn.Module):
         activations and, with ``winograd``, its wide 3x3 stride-1 convolutions as Winograd F(4x4, 3x3)
         (``Backbone.prepare_for_inference``), the BEV encoder's temporal self-attention with its share of the
         positional embedding computed once (``BEVEncoder.prepare_for_inference``); plans equal the trained
-        model's to float rounding. ``winograd`` None: on where the model's weights are on the CPU and it is not compiled (on a GPU, cuDNN picks its
-        own algorithms; inductor does not keep the strided views its tiles are read through).
+        model's to float rounding. ``winograd`` None: on where the model's weights are on the CPU and it is not
+        compiled (on a GPU, cuDNN picks its own algorithms; inductor does not keep the strided views its tiles
+        are read through).
         Deformable attention picks its fast path by itself.
 
         ``compile``: the backbone and the BEV encoder also go through ``torch.compile`` (inductor) with their
