@@ -1,5 +1,7 @@
 # `make demo` and `make test` each create .venv and install everything they need.
 PYTHON ?= python3
+# test workers (pytest-xdist), the CPU's cores shared among them (tests/conftest.py)
+TEST_WORKERS ?= 2
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
@@ -25,7 +27,7 @@ readme-results: $(STAMP)
 	$(VENV)/bin/echop report --run runs/demo --readme README.md --figure docs/figures/demo.png
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS)
 
 bench-synth: $(STAMP)
 	$(PY) -m benchmarks.bench_synth

@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
+import torch
 
 from echop.synth.generate import SynthConfig, generate
+
+if "PYTEST_XDIST_WORKER_COUNT" in os.environ:  # pytest -n K: the cores shared among the K workers
+    torch.set_num_threads(max(1, torch.get_num_threads() // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
 
 TINY = dict(scenes=4, seed=3, keyframes=10, width=320, height=180, workers=2)
 
