@@ -11,10 +11,10 @@ median over rounds of the two variants' times in the same round.
    3x3 stride-1 convolutions at the presets' shapes: oneDNN's direct kernel against Winograd F(4x4, 3x3).
 2. Eval forward per stage (backbone, BEV encoder without and with a previous BEV, head) for each preset:
    "reference" (grid_sample attention, BatchNorm as trained), "direct" (gather attention, BatchNorm folded,
-   channels-last), "fast" (direct, plus the wide 3x3 stride-1 convolutions as Winograd F(4x4, 3x3): what
+   channels-last, TSA's positional share computed once), "fast" (direct, plus the wide 3x3 stride-1 convolutions as Winograd F(4x4, 3x3): what
    ``load_model`` gives on the CPU) and "compiled" (direct, then the backbone and encoder through
-   torch.compile with frozen weights; its compile time is in warm_up_s), all under inference_mode;
-   ``one_forward``: each variant's seconds, minor page faults and system CPU seconds in one more forward.
+   torch.compile with frozen weights; its compile time is in warm_up_s), all under inference_mode, with
+   the machine's sgemm rate timed in the same rounds (``SgemmProbe``); ``one_forward``: each variant's seconds, minor page faults and system CPU seconds in one more forward.
 3. Training step (forward + backward + AdamW) with cfc on and off, each with both attention paths; training
    samples/s at the tiny preset.
 4. ``malloc``: the fast eval forward and the (gather, cfc on) training step in two worker processes, one that
@@ -198,8 +198,26 @@ def variant(preset: str, name: str) -> EchoP:
     return model
 
 
+class SgemmProbe:
+    """The machine's speed while a stage is timed: one 2048 x 2048 x 2048 float32 matrix product (8.6 GMAC),
+    timed in every round beside the variants. This machine's rate drifts between about 45 and 75 GMAC/s
+    within a minute (a shared host), so a stage's seconds are comparable across runs only with it."""
+
+    N = 2048
+
+    def __init__(self):
+        self.a = torch.randn(self.N, self.N, generator=torch.Generator().manual_seed(0))
+
+    def __call__(self):
+        torch.mm(self.a, self.a)
+
+    def gmac_s(self, seconds: float) -> float:
+        return round(self.N**3 / seconds / 1e9, 1)
+
+
 def stage_latency(preset: str, iters: int, variants: tuple[str, ...] = VARIANTS) -> dict:
     models = {k: variant(preset, k) for k in variants}
+    probe = SgemmProbe()
     batch = nuscenes_batch(models["reference"].cfg, B=1, Q=1)
     img, l2i, can = batch["img"][:, -1], batch["lidar2img"][:, -1], batch["can_bus"][:, -1]
     cmd = batch["ego_fut_cmd"].argmax(-1)
@@ -224,9 +242,10 @@ def stage_latency(preset: str, iters: int, variants: tuple[str, ...] = VARIANTS)
             stages[stage](models[k])
 
     for stage in stages:
-        t = interleaved({k: (lambda k=k: run(stage, k)) for k in models}, iters)
-        out[stage] = {k: round(v, 4) for k, v in t.items()} | {
+        t = interleaved({k: (lambda k=k: run(stage, k)) for k in models} | {"probe": probe}, iters)
+        out[stage] = {k: round(t[k], 4) for k in models} | {
             f"speedup_{k}": round(t.ratio("reference", k), 2) for k in models if k != "reference"}
+        out[stage]["machine_sgemm_gmac_s"] = probe.gmac_s(t["probe"])
         if {"direct", "fast"} <= models.keys():  # what Winograd adds
             out[stage]["fast_over_direct"] = round(t.ratio("direct", "fast"), 3)
     out["one_forward"] = {k: timed(lambda k=k: run("forward_s", k)) for k in models}
