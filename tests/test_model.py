@@ -296,22 +296,16 @@ def test_tsa_value_is_the_layer0_query_when_a_previous_bev_exists():
         assert not torch.allclose(value, first[0])
 
 
-def random_tsa(dim: int = 16, heads: int = 2, points: int = 2, shift_both: bool = True):
-    """A TSA whose offsets and weights are not their initial ones (the weights start at zero: uniform points)."""
-    from echop.model.bev_encoder import TemporalSelfAttention
-
-    tsa = TemporalSelfAttention(dim=dim, heads=heads, points=points, dropout=0.0, shift_both=shift_both).eval()
-    with torch.no_grad():
-        for lin in (tsa.offsets, tsa.weights):
-            lin.weight.normal_(0, 0.3), lin.bias.normal_(0, 0.5)
-    return tsa
-
-
 def test_without_a_previous_bev_tsa_is_the_queue_of_the_query_twice():
     """No previous BEV: TSA reads one value map with the 2P points of both queue frames, which is BEVFormer's
     two-frame queue [query, query] (value projected twice, two levels) to rounding."""
+    from echop.model.bev_encoder import TemporalSelfAttention
+
     torch.manual_seed(0)
-    tsa, (H, W) = random_tsa(), (4, 5)
+    tsa, (H, W) = TemporalSelfAttention(dim=16, heads=2, points=2, dropout=0.0).eval(), (4, 5)
+    with torch.no_grad():  # off the initialisation (whose weights are zero: uniform points)
+        for lin in (tsa.offsets, tsa.weights):
+            lin.weight.normal_(0, 0.3), lin.bias.normal_(0, 0.5)
     query, pos = torch.randn(2, H * W, 16), torch.randn(2, H * W, 16)
     i, j = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
     ref = torch.stack([(j.flatten() + 0.5) / W, (i.flatten() + 0.5) / H], -1)
@@ -352,12 +346,12 @@ def test_prepared_encoder_folds_the_positional_embedding_and_encodes_the_same():
     with torch.no_grad():
         feats = model.backbone(img)
         prev = torch.randn(2, enc.bev_h * enc.bev_w, enc.dim)
+        bevs = []
         for p, valid in ((None, None), (prev, None), (prev, torch.tensor([True, False]))):
             before = enc(feats, l2i, can, img.shape[-2:], p, valid)
-            after = prepared(feats, l2i, can, img.shape[-2:], p, valid)
-            torch.testing.assert_close(after, before, atol=1e-5, rtol=0)
-        with_prev = enc(feats, l2i, can, img.shape[-2:], prev)
-    assert (with_prev - before).abs().max() > 1e-3  # the history reaches the BEV: the cases differ
+            torch.testing.assert_close(prepared(feats, l2i, can, img.shape[-2:], p, valid), before, atol=1e-5, rtol=0)
+            bevs.append(before)
+    assert (bevs[1] - bevs[0]).abs().max() > 1e-3  # the history reaches the BEV: the cases differ
 
 
 def test_the_echo_pass_plans_with_the_reversed_command_from_the_predicted_future():
