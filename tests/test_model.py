@@ -86,6 +86,20 @@ def test_prepared_for_inference_plans_the_same_and_refuses_to_train():
         model.train()
 
 
+def test_prepared_model_plans_under_bf16_autocast_with_a_history():
+    """The folded TSA's products run under autocast (benchmarks.bench_gpu's bf16 latency): with a previous BEV
+    its two halves are summed, in bf16, to about the fp32 plan."""
+    torch.manual_seed(0)
+    model = build("tiny").eval().prepare_for_inference(winograd=False)
+    batch = make_batch(model.cfg, B=1, Q=3)
+    with torch.inference_mode():
+        fp32 = model(batch)["trajs"]
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            bf16 = model(batch)["trajs"]
+    assert bool(batch["prev_exists"][:, -1].all())  # the last frame is encoded with its previous BEV
+    torch.testing.assert_close(bf16.float(), fp32, atol=0.05 * float(fp32.abs().max()), rtol=0)
+
+
 def test_compiled_for_inference_plans_the_same_with_and_without_history():
     """prepare_for_inference(compile=True): the backbone and encoder compiled with frozen weights plan as the
     eager model, for a batch whose samples have a history and one that has none (three compiled graphs)."""

@@ -91,9 +91,11 @@ class TemporalSelfAttention(DeformableProjections):
             q = torch.cat([query if prev is None else prev, query + pos], -1)  # [B, HW, 2C]
             off, logits = self.offsets(q), self.weights(q)
         else:
-            y = torch.matmul(query, self.w_sum_t) if prev is None else torch.matmul(prev, self.w_prev_t)
-            if prev is not None:
-                y.view(B * HW, -1).addmm_(query.reshape(B * HW, C), self.w_query_t)
+            if prev is None:
+                y = torch.matmul(query, self.w_sum_t)
+            else:  # (out of place: autocast casts addmm's operands, not an in-place addmm_'s)
+                y = torch.addmm(torch.matmul(prev, self.w_prev_t).view(B * HW, -1), query.reshape(B * HW, C),
+                                self.w_query_t).view(B, HW, -1)
             y += self.pos_term  # [B, HW, M*2*P*3]
             off, logits = y[..., :M * 2 * P * 2], y[..., M * 2 * P * 2:]
         off = off.view(B, HW, M, 2, 1, P, 2).transpose(2, 3)
