@@ -11,10 +11,11 @@ median over rounds of the two variants' times in the same round.
    3x3 stride-1 convolutions at the presets' shapes: oneDNN's direct kernel against Winograd F(4x4, 3x3).
 2. Eval forward per stage (backbone, BEV encoder without and with a previous BEV, head) for each preset:
    "reference" (grid_sample attention, BatchNorm as trained), "direct" (gather attention, BatchNorm folded,
-   channels-last, TSA's positional share computed once), "fast" (direct, plus the wide 3x3 stride-1 convolutions as Winograd F(4x4, 3x3): what
-   ``load_model`` gives on the CPU) and "compiled" (direct, then the backbone and encoder through
-   torch.compile with frozen weights; its compile time is in warm_up_s), all under inference_mode, with
-   the machine's sgemm rate timed in the same rounds (``SgemmProbe``); ``one_forward``: each variant's seconds, minor page faults and system CPU seconds in one more forward.
+   channels-last, TSA's positional share computed once), "fast" (direct, plus the wide 3x3 stride-1
+   convolutions as Winograd F(4x4, 3x3): what ``load_model`` gives on the CPU) and "compiled" (direct, then
+   the backbone and encoder through torch.compile with frozen weights; its compile time is in warm_up_s),
+   all under inference_mode, with the machine's sgemm rate timed in the same rounds (``SgemmProbe``);
+   ``one_forward``: each variant's seconds, minor page faults and system CPU seconds in one more forward.
 3. Training step (forward + backward + AdamW) with cfc on and off, each with both attention paths; training
    samples/s at the tiny preset.
 4. ``malloc``: the fast eval forward and the (gather, cfc on) training step in two worker processes, one that
@@ -200,8 +201,8 @@ def variant(preset: str, name: str) -> EchoP:
 
 class SgemmProbe:
     """The machine's speed while a stage is timed: one 2048 x 2048 x 2048 float32 matrix product (8.6 GMAC),
-    timed in every round beside the variants. This machine's rate drifts between about 45 and 75 GMAC/s
-    within a minute (a shared host), so a stage's seconds are comparable across runs only with it."""
+    timed in every round beside the variants. This machine's rate drifts between about 45 and 85 GMAC/s
+    within minutes (a shared host), so a stage's seconds are comparable across runs only with it."""
 
     N = 2048
 

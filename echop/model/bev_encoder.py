@@ -62,7 +62,12 @@ class TemporalSelfAttention(DeformableProjections):
     def __init__(self, dim: int, heads: int, points: int, dropout: float, shift_both: bool = True):
         super().__init__(2 * dim, dim, heads, 2, points, dropout)  # offsets per queue frame(2) x heads x points
         self.shift_both = shift_both
-        self.folded = False  # fold_positional
+        for name in ("w_prev_t", "w_query_t", "w_sum_t", "pos_term"):  # set by fold_positional, for inference
+            self.register_buffer(name, None, persistent=False)
+
+    @property
+    def folded(self) -> bool:
+        return self.pos_term is not None
 
     def fold_positional(self, pos: torch.Tensor) -> None:
         """Inference, in place (weights frozen from here on, as BatchNorm folding freezes the backbone's):
@@ -74,11 +79,9 @@ class TemporalSelfAttention(DeformableProjections):
         weight = torch.cat([self.offsets.weight, self.weights.weight]).detach()  # [M*2*P*3, 2C]
         bias = torch.cat([self.offsets.bias, self.weights.bias]).detach()
         w_prev, w_query = weight[:, :C], weight[:, C:]
-        self.register_buffer("w_prev_t", w_prev.t().contiguous(), persistent=False)  # [C, M*2*P*3]
-        self.register_buffer("w_query_t", w_query.t().contiguous(), persistent=False)
-        self.register_buffer("w_sum_t", (w_prev + w_query).t().contiguous(), persistent=False)
-        self.register_buffer("pos_term", torch.addmm(bias, pos.detach(), w_query.t()), persistent=False)  # [HW, M*2*P*3]
-        self.folded = True
+        self.w_prev_t, self.w_query_t = w_prev.t().contiguous(), w_query.t().contiguous()  # [C, M*2*P*3]
+        self.w_sum_t = (w_prev + w_query).t().contiguous()
+        self.pos_term = torch.addmm(bias, pos.detach(), w_query.t())  # [HW, M*2*P*3]
 
     def sampling(self, prev: torch.Tensor | None, query: torch.Tensor, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The linear layers on q = [prev, query + pos] [B, HW, 2C] (prev None: the query stands in) ->
