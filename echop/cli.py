@@ -104,7 +104,8 @@ def _train(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     from .evaluate import evaluate
 
-    evaluate(args.checkpoint, args.infos, args.out, args.weights, args.max_samples, args.subset, compile=args.compile)
+    evaluate(args.checkpoint, args.infos, args.out, args.weights, args.max_samples, args.subset, compile=args.compile,
+             amp=args.amp)
     return 0
 
 
@@ -262,6 +263,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "`echop train subset=N` trains on (an overfitting check: pass the training infos)")
     p.add_argument("--compile", action="store_true", help="torch.compile the backbone and BEV encoder with frozen "
                    "weights: faster per frame after a one-off compile of minutes (benchmarks.bench_model measures it)")
+    p.add_argument("--amp", choices=("none", "bf16"), default="none", help="bf16: the forward under CPU bfloat16 "
+                   "autocast, to measure its effect on the metrics (on CPUs without AVX-512 BF16 or AMX it is slower)")
     p.set_defaults(func=_eval)
 
     p = sub.add_parser("export-weights", help="a checkpoint's weights as .safetensors (no pickle), the config inside; "

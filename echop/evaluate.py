@@ -90,11 +90,15 @@ def bev_spread(total: torch.Tensor, total_sq: torch.Tensor, n: int) -> float:
 
 
 def evaluate(checkpoint: str, infos_path: str | None, out_dir: str, weights: str = "ema", max_samples: int = 0,
-             subset: int = 0, log=print, compile: bool = False) -> dict:
+             subset: int = 0, log=print, compile: bool = False, amp: str = "none") -> dict:
     """Score ``checkpoint`` on the infos (the first ``max_samples``; of those, ``subset`` samples spread
-    evenly, as ``echop train subset=N`` picks them). ``compile``: see ``EchoP.prepare_for_inference``."""
+    evenly, as ``echop train subset=N`` picks them). ``compile``: see ``EchoP.prepare_for_inference``.
+    ``amp`` "bf16": the forward under CPU bfloat16 autocast (matrix products and convolutions in bf16), to
+    measure what bf16 inference does to the metrics; "none": float32."""
     if max_samples < 0 or subset < 0:
         raise InputError(f"--max-samples and --subset count samples (0: all); got {max_samples} and {subset}")
+    if amp not in ("none", "bf16"):
+        raise InputError(f"--amp is 'none' or 'bf16'; got {amp!r}")
     model, cfg = load_model(checkpoint, weights, compile=compile)
     infos_path = infos_path or cfg.val_infos
     if not infos_path:
@@ -116,7 +120,9 @@ def evaluate(checkpoint: str, infos_path: str | None, out_dir: str, weights: str
         for batch in tqdm(loader, desc="eval", dynamic_ncols=True):
             if "img" not in batch:
                 continue
-            out = model(batch)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp == "bf16"):
+                out = model(batch)
+            out = {k: v.float() if torch.is_tensor(v) and v.is_floating_point() else v for k, v in out.items()}
             preds.append(out["traj"][0].cumsum(0).numpy())
             if isinstance(model, EchoP):
                 consistency.append(float(model.consistency(out["bev"], batch["ego_fut_cmd"].argmax(-1))[0]))
@@ -138,7 +144,7 @@ def evaluate(checkpoint: str, infos_path: str | None, out_dir: str, weights: str
     cmds = np.array([int(np.argmax(i["gt_ego_fut_cmd"])) for i in infos])
     baseline = dict(arrays, pred_traj=np.stack([constant_velocity(i) for i in infos]))
     command_mean = dict(arrays, pred_traj=command_mean_plans(arrays["gt_traj"], valid, cmds))
-    metrics = {"checkpoint": str(checkpoint), "weights": weights, "model": aggregate(l2, col, valid),
+    metrics = {"checkpoint": str(checkpoint), "weights": weights, "amp": amp, "model": aggregate(l2, col, valid),
                "per_command": {c: aggregate(l2, col, valid & (cmds == k)) for k, c in enumerate(COMMANDS)},
                "constant_velocity": aggregate(*per_step(baseline)),
                "command_mean": aggregate(*per_step(command_mean)),

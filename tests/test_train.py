@@ -157,6 +157,14 @@ def test_eval_writes_predictions_metrics_and_consistency(train_infos, infos, tmp
     assert counters["stats"]["unique_graphs"] > graphs  # it did compile
     with np.load(tmp_path / "ew" / "predictions.npz") as a, np.load(tmp_path / "ec" / "predictions.npz") as b:
         np.testing.assert_allclose(b["pred_traj"], a["pred_traj"], atol=1e-4, rtol=0)
+    # --amp bf16: the forward under CPU bf16 autocast plans near the float32 plans, not equal to them.
+    assert cli.main(["eval", "--checkpoint", str(weights), "--infos", val, "--out", str(tmp_path / "eb"), "--amp", "bf16",
+                     "--max-samples", "4"]) == 0
+    assert json.loads((tmp_path / "eb" / "metrics.json").read_text())["amp"] == "bf16"
+    with np.load(tmp_path / "ew" / "predictions.npz") as a, np.load(tmp_path / "eb" / "predictions.npz") as b:
+        fp32, bf16 = a["pred_traj"][:4], b["pred_traj"]
+        assert not np.array_equal(bf16, fp32)
+        np.testing.assert_allclose(bf16, fp32, atol=0.05 * np.abs(fp32).max(), rtol=0)
     assert cli.main(["export-weights", "--checkpoint", run["last_checkpoint"], "--out", str(tmp_path / "w.pt")]) == 2
     for bad in (["--max-samples", "-1"], ["--subset", "-2"]):
         assert cli.main(["eval", "--checkpoint", str(weights), "--infos", val, "--out", str(tmp_path / "x"), *bad]) == 2
