@@ -99,6 +99,26 @@ def test_gather_matches_the_reference_in_float32(name, shapes, M, P, B, spread):
     assert o1.abs().max() > 0.1 and l2.abs().max() > 1.0  # not a vacuous comparison
 
 
+@pytest.mark.parametrize("name", ["tsa", "sca"])
+def test_gather_matches_the_reference_at_the_benchmarks_full_paper_shapes(name):
+    """The issue's bound at full size (benchmarks.bench_model's inputs: TSA 10 000 queries on two 100x100 maps,
+    SCA 6 x 2 500 queries on 12x20 maps): outputs and value gradients within 1e-5, the location and weight
+    gradients within 1e-5 of their largest entry. It holds because the gather path computes each point's
+    column as grid_sample does (g W / 2 + (W - 1) / 2, rounded once): rounded otherwise (loc W - 1/2), a
+    column near 100 moves by 4e-6 px and TSA's outputs by up to 1.17e-5."""
+    from benchmarks.bench_model import KERNEL_SHAPES, kernel_inputs
+
+    value, shapes, loc, weights = kernel_inputs(**KERNEL_SHAPES[name])
+    leaves = [t.requires_grad_(True) for t in (value, loc, weights)]
+    grad = torch.randn(value.shape[0], loc.shape[1], value.shape[2] * value.shape[3], generator=torch.Generator().manual_seed(1))
+    (o1, *g1), (o2, *g2) = [(out, *torch.autograd.grad(out, leaves, grad)) for out in
+                            (fn(value, shapes, loc, weights) for fn in (ms_deform_attn_gather, ms_deform_attn_reference))]
+    assert (o1 - o2).abs().max() <= 1e-5 and (g1[0] - g2[0]).abs().max() <= 1e-5
+    for a, b in zip(g1[1:], g2[1:]):
+        assert (a - b).abs().max() <= 1e-5 * b.abs().max()
+    assert o2.abs().max() > 1.0 and g2[1].abs().max() > 100.0  # not a vacuous comparison
+
+
 def test_auto_picks_gather_and_the_reference_while_tracing(monkeypatch):
     calls = []
     monkeypatch.setattr(da, "ms_deform_attn_gather", lambda *a: calls.append("gather") or ms_deform_attn_gather(*a))

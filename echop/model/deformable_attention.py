@@ -230,13 +230,19 @@ def bilinear_taps(spatial_shapes: list[tuple[int, int]], sampling_locations: tor
         H, W, Wp = hw[:, :1], hw[:, 1:], hw[:, 1:] + 3  # [L, 1]
         starts = torch.cat([hw.new_zeros(1), ((hw[:, 0] + 3) * (hw[:, 1] + 3)).cumsum(0)[:-1]]).view(L, 1)
         zero = hw.new_zeros(())
-    fractions = []
+    fractions, one = [], torch.ones((), device=dev, dtype=ftype)
     for coord, size in ((sampling_locations[..., 0], W), (sampling_locations[..., 1], H)):
-        raw = (coord.to(ftype) * size).add_(0.5)  # [B, Q, M, L, P] column (row) in the padded map
-        c = raw.clamp(zero, size + 1)
+        # [B, Q, M, L, P] column (row) in the value map, computed as the reference's grid_sample computes it:
+        # g = 2 loc - 1, then g size / 2 + (size - 1) / 2 as one multiply-add (the compiler fuses grid_sample's,
+        # and addcmul's, on the CPU), so that the fractions, hence the samples, are the reference's (a rounding
+        # more or less moves a column near 100 by 4e-6 px, and a sample by up to 1.4e-5)
+        half = one * size / 2  # [] or [L, 1]
+        raw = torch.addcmul(half - 0.5, torch.addcmul(-one, coord.to(ftype), 2 * one), half)
+        c = raw.clamp(zero - 1, size)  # the padded map's [0, W + 1] (its columns are these + 1)
         derivative = torch.where(c == raw, size, 0.0) if grads else None  # clamp's gradient: inclusive bounds
         c0 = c.floor()
-        fractions.append((c0.nan_to_num_(0.0), c.sub_(c0), derivative))  # a NaN location: row 0, its weights NaN
+        fraction = c.sub_(c0)
+        fractions.append((c0.nan_to_num_(-1.0), fraction, derivative))  # a NaN location: the padded map's row 0
     (x0, fx, dx), (y0, fy, dy) = fractions
     if ftype != sampling_locations.dtype:  # the weights in the locations' dtype
         fx, fy, dx, dy = (t if t is None else t.to(sampling_locations.dtype) for t in (fx, fy, dx, dy))
@@ -245,7 +251,8 @@ def bilinear_taps(spatial_shapes: list[tuple[int, int]], sampling_locations: tor
     w01, w11 = a0 * fx, a1 * fx
     weights = torch.stack([a0 - w01, w01, a1 - w11, w11], -1)  # [B, Q, M, L, P, 4]
     heads = torch.arange(M, device=dev, dtype=ftype).view(1, 1, M, 1, 1)
-    first = (maps.view(B, -1, 1, 1, 1).to(ftype) * M + heads) * S_pad + starts  # [B, 1 or Q, M, L, 1]: each level's row 0
+    # [B, 1 or Q, M, L, 1]: the row of each level's cell (0, 0), the padded map's (1, 1)
+    first = (maps.view(B, -1, 1, 1, 1).to(ftype) * M + heads) * S_pad + (starts + Wp + 1)
     top_left = x0.add_(y0.mul_(Wp)).add_(first).to(itype)
     steps = torch.tensor([0, 1, 0, 1], device=dev, dtype=itype) + torch.tensor([0, 0, 1, 1], device=dev, dtype=itype) * (
         Wp if isinstance(Wp, int) else Wp.to(itype).view(L, 1, 1))  # [4] or [L, 1, 4]: the taps' offsets
