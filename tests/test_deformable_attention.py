@@ -119,6 +119,17 @@ def test_gather_matches_the_reference_at_the_benchmarks_full_paper_shapes(name):
     assert o2.abs().max() > 1.0 and g2[1].abs().max() > 100.0  # not a vacuous comparison
 
 
+def test_bf16_locations_read_the_taps_of_their_float32_values():
+    """bf16 locations (autocast) still get exact rows: the rows' and weights' arithmetic is float32 at least (in
+    bf16 the integers past 256, such as the rows of this 2 760-row table, would round to other rows)."""
+    g = torch.Generator().manual_seed(3)
+    value = torch.randn(1, 12 * 20, 8, 4, generator=g)
+    loc = torch.rand(1, 50, 8, 1, 4, 2, generator=g).to(torch.bfloat16)
+    weights = torch.softmax(torch.randn(1, 50, 8, 4, generator=g), -1).view(1, 50, 8, 1, 4)
+    out = ms_deform_attn_gather(value, [(12, 20)], loc, weights)
+    torch.testing.assert_close(out, ms_deform_attn_gather(value, [(12, 20)], loc.float(), weights), atol=1e-6, rtol=0)
+
+
 def test_auto_picks_gather_and_the_reference_while_tracing(monkeypatch):
     calls = []
     monkeypatch.setattr(da, "ms_deform_attn_gather", lambda *a: calls.append("gather") or ms_deform_attn_gather(*a))

@@ -88,7 +88,8 @@ def test_prepared_for_inference_plans_the_same_and_refuses_to_train():
 
 def test_prepared_model_plans_under_bf16_autocast_with_a_history():
     """The folded TSA's products run under autocast (benchmarks.bench_gpu's bf16 latency): with a previous BEV
-    its two halves are summed, in bf16, to about the fp32 plan."""
+    its two halves are summed, in bf16, to about the fp32 plan (0.6 % of its largest entry off; 3.8 % while
+    the pillars, SCA's points and the taps' rows were bf16 arithmetic)."""
     torch.manual_seed(0)
     model = build("tiny").eval().prepare_for_inference(winograd=False)
     batch = make_batch(model.cfg, B=1, Q=3)
@@ -97,7 +98,29 @@ def test_prepared_model_plans_under_bf16_autocast_with_a_history():
         with torch.autocast("cpu", dtype=torch.bfloat16):
             bf16 = model(batch)["trajs"]
     assert bool(batch["prev_exists"][:, -1].all())  # the last frame is encoded with its previous BEV
-    torch.testing.assert_close(bf16.float(), fp32, atol=0.05 * float(fp32.abs().max()), rtol=0)
+    torch.testing.assert_close(bf16.float(), fp32, atol=0.02 * float(fp32.abs().max()), rtol=0)
+
+
+def test_under_bf16_autocast_the_pillars_and_scas_points_stay_float32(monkeypatch):
+    """The pillar projection runs outside autocast (BEVFormer's ``force_fp32`` point_sampling) and SCA's inference
+    points are float32: as bf16 products, pixel coordinates near 1 000 would move by up to 4 px."""
+    from benchmarks.bench_model import nuscenes_batch
+
+    import echop.model.bev_encoder as bev_encoder
+
+    torch.manual_seed(0)
+    model = build("tiny").eval()
+    batch = nuscenes_batch(model.cfg, B=1, Q=1)
+    l2i, hw = batch["lidar2img"][:, -1], batch["img"].shape[-2:]
+    uv, visible = model.encoder.pillars_in_cameras(l2i, hw)
+    points = []
+    gather = bev_encoder.ms_deform_attn_gather
+    monkeypatch.setattr(bev_encoder, "ms_deform_attn_gather", lambda v, s, loc, *a, **k: points.append(loc) or gather(v, s, loc, *a, **k))
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+        uv_amp, visible_amp = model.encoder.pillars_in_cameras(l2i, hw)
+        model(batch)
+    assert torch.equal(uv_amp, uv) and torch.equal(visible_amp, visible)
+    assert points and all(loc.dtype == torch.float32 for loc in points)
 
 
 def test_compiled_for_inference_plans_the_same_with_and_without_history():

@@ -191,7 +191,9 @@ class SpatialCrossAttention(DeformableProjections):
         N, M, P, Z = visible.shape[1], self.heads, self.points, self.num_z
         b, n, cell = visible.nonzero(as_tuple=True)  # [K] pairs
         q = query[b, cell]  # [K, C]
-        off = self.offsets(q).view(-1, M, 1, P // Z, Z, 2)  # [K, M, 1, P/Z, Z, 2] in feature-map cells
+        # [K, M, 1, P/Z, Z, 2] in feature-map cells, in the reference points' dtype (bf16 under autocast would
+        # place the points to 1/256 of the map, where the rebatched path's division promotes them to float32)
+        off = self.offsets(q).to(ref_cam.dtype).view(-1, M, 1, P // Z, Z, 2)
         # normalised, around each pillar's points (in place, no gradients here: the layout stays contiguous)
         loc = off.div_(off.new_tensor([hw[1], hw[0]])).add_(ref_cam[b, n, cell][:, None, None, None]).view(1, -1, M, 1, P, 2)
         w = softmax_over_points(self.weights(q).view(1, -1, M, 1, P))
@@ -277,18 +279,21 @@ class BEVEncoder(nn.Module):
                          -1).flatten(0, 1)
 
     def pillars_in_cameras(self, lidar2img: torch.Tensor, image_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Project the pillar points of every cell: normalised image points [B, N, HW, Z, 2] and visibility [B, N, HW]."""
-        x0, y0, z0, x1, y1, z1 = self.pc_range
-        zs = z0 + (torch.arange(self.num_z, device=lidar2img.device) + 0.5) / self.num_z * (z1 - z0)
-        xy = self.ref_2d * self.ref_2d.new_tensor([x1 - x0, y1 - y0]) + self.ref_2d.new_tensor([x0, y0])  # [HW, 2] lidar
-        pts = torch.cat([xy[:, None].expand(-1, self.num_z, 2), zs[None, :, None].expand(xy.shape[0], -1, 1),
-                         torch.ones(xy.shape[0], self.num_z, 1, device=xy.device)], -1)  # [HW, Z, 4]
-        cam = torch.einsum("bnij,hzj->bnhzi", lidar2img, pts)  # [B, N, HW, Z, 4]
-        depth = cam[..., 2:3]
-        uv = cam[..., :2] / depth.clamp(min=1e-5)
-        uv = uv / uv.new_tensor([image_hw[1], image_hw[0]])
-        ok = (depth[..., 0] > 1e-5) & (uv > 0).all(-1) & (uv < 1).all(-1)
-        return uv, ok.any(-1)
+        """Project the pillar points of every cell: normalised image points [B, N, HW, Z, 2] and visibility [B, N, HW].
+        Outside autocast, in lidar2img's dtype, as BEVFormer's ``point_sampling`` (``force_fp32``): under bf16
+        autocast the projection would be a bf16 product, its pixel coordinates near 1 000 good to 4 px."""
+        with torch.autocast(lidar2img.device.type, enabled=False):
+            x0, y0, z0, x1, y1, z1 = self.pc_range
+            zs = z0 + (torch.arange(self.num_z, device=lidar2img.device) + 0.5) / self.num_z * (z1 - z0)
+            xy = self.ref_2d * self.ref_2d.new_tensor([x1 - x0, y1 - y0]) + self.ref_2d.new_tensor([x0, y0])  # [HW, 2] lidar
+            pts = torch.cat([xy[:, None].expand(-1, self.num_z, 2), zs[None, :, None].expand(xy.shape[0], -1, 1),
+                             torch.ones(xy.shape[0], self.num_z, 1, device=xy.device)], -1)  # [HW, Z, 4]
+            cam = torch.einsum("bnij,hzj->bnhzi", lidar2img, pts)  # [B, N, HW, Z, 4]
+            depth = cam[..., 2:3]
+            uv = cam[..., :2] / depth.clamp(min=1e-5)
+            uv = uv / uv.new_tensor([image_hw[1], image_hw[0]])
+            ok = (depth[..., 0] > 1e-5) & (uv > 0).all(-1) & (uv < 1).all(-1)
+            return uv, ok.any(-1)
 
     def forward(self, feats: torch.Tensor, lidar2img: torch.Tensor, can_bus: torch.Tensor, image_hw: tuple[int, int],
                 prev_bev: torch.Tensor | None = None, prev_valid: torch.Tensor | None = None) -> torch.Tensor:

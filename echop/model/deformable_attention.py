@@ -219,7 +219,8 @@ def bilinear_taps(spatial_shapes: list[tuple[int, int]], sampling_locations: tor
     zero gradient), so no tap needs a bounds check. With ``grads``, also what :func:`taps_backward` needs."""
     B, Q, M, L, P, _ = sampling_locations.shape
     dev, itype = sampling_locations.device, maps.dtype
-    ftype = torch.float64 if itype == torch.int64 else sampling_locations.dtype  # the rows' arithmetic, exact
+    wtype = torch.promote_types(sampling_locations.dtype, torch.float32)  # the weights': float32 at least
+    ftype = torch.float64 if itype == torch.int64 else wtype  # the rows' arithmetic, exact (bf16 is exact to 256)
     S_pad = sum((h + 3) * (w + 3) for h, w in spatial_shapes)
     if len(set(spatial_shapes)) == 1:  # one map size (TSA's queue, SCA's cameras): Python scalars, cheaper ops
         (H, W), Wp = spatial_shapes[0], spatial_shapes[0][1] + 3
@@ -244,8 +245,8 @@ def bilinear_taps(spatial_shapes: list[tuple[int, int]], sampling_locations: tor
         fraction = c.sub_(c0)
         fractions.append((c0.nan_to_num_(-1.0), fraction, derivative))  # a NaN location: the padded map's row 0
     (x0, fx, dx), (y0, fy, dy) = fractions
-    if ftype != sampling_locations.dtype:  # the weights in the locations' dtype
-        fx, fy, dx, dy = (t if t is None else t.to(sampling_locations.dtype) for t in (fx, fy, dx, dy))
+    if ftype != wtype:
+        fx, fy, dx, dy = (t if t is None else t.to(wtype) for t in (fx, fy, dx, dy))
     a1 = fy * attention_weights  # attention x the bilinear weight of the lower row
     a0 = attention_weights - a1
     w01, w11 = a0 * fx, a1 * fx
