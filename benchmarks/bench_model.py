@@ -201,7 +201,7 @@ def variant(preset: str, name: str) -> EchoP:
 
 class SgemmProbe:
     """The machine's speed while a stage is timed: one 2048 x 2048 x 2048 float32 matrix product (8.6 GMAC),
-    timed in every round beside the variants. This machine's rate drifts between about 45 and 85 GMAC/s
+    timed in every round beside the variants. This machine's rate drifts between about 45 and 90 GMAC/s
     within minutes (a shared host), so a stage's seconds are comparable across runs only with it."""
 
     N = 2048
