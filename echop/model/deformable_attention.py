@@ -225,12 +225,12 @@ def bilinear_taps(spatial_shapes: list[tuple[int, int]], sampling_locations: tor
     if len(set(spatial_shapes)) == 1:  # one map size (TSA's queue, SCA's cameras): Python scalars, cheaper ops
         (H, W), Wp = spatial_shapes[0], spatial_shapes[0][1] + 3
         starts = torch.arange(L, device=dev, dtype=ftype).view(L, 1) * ((H + 3) * Wp) if L > 1 else 0
-        zero = 0
+        low = -1  # the clamp's lower bound: column (row) -1, the padded map's 0
     else:  # per level, broadcast over [..., L, P]
         hw = torch.tensor(spatial_shapes, device=dev, dtype=ftype)  # [L, 2] (H, W)
         H, W, Wp = hw[:, :1], hw[:, 1:], hw[:, 1:] + 3  # [L, 1]
         starts = torch.cat([hw.new_zeros(1), ((hw[:, 0] + 3) * (hw[:, 1] + 3)).cumsum(0)[:-1]]).view(L, 1)
-        zero = hw.new_zeros(())
+        low = -hw.new_ones(())  # (a tensor, as the per-level upper bound is)
     fractions, one = [], torch.ones((), device=dev, dtype=ftype)
     for coord, size in ((sampling_locations[..., 0], W), (sampling_locations[..., 1], H)):
         # [B, Q, M, L, P] column (row) in the value map, computed as the reference's grid_sample computes it:
@@ -239,7 +239,7 @@ def bilinear_taps(spatial_shapes: list[tuple[int, int]], sampling_locations: tor
         # more or less moves a column near 100 by 4e-6 px, and a sample by up to 1.4e-5)
         half = one * size / 2  # [] or [L, 1]
         raw = torch.addcmul(half - 0.5, torch.addcmul(-one, coord.to(ftype), 2 * one), half)
-        c = raw.clamp(zero - 1, size)  # the padded map's [0, W + 1] (its columns are these + 1)
+        c = raw.clamp(low, size)  # the padded map's [0, W + 1] (its columns are these + 1)
         derivative = torch.where(c == raw, size, 0.0) if grads else None  # clamp's gradient: inclusive bounds
         c0 = c.floor()
         fraction = c.sub_(c0)
