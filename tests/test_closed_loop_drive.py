@@ -126,7 +126,7 @@ def test_the_model_sees_the_datasets_inputs_and_the_feature_cache_changes_nothin
     assert info["gt_ego_his_trajs"] == pytest.approx(np.array([[0.0, 0.5 * v]] * 2), abs=0.03)
     assert info["can_bus"][13] == pytest.approx(v) and info["gt_ego_fut_cmd"].tolist() == [0.0, 0.0, 1.0]
     uncached = ModelPolicy(*_fresh(model, cfg), "uncached")
-    uncached.model.backbone = uncached.model.backbone.backbone  # unwrap the cache
+    uncached.model.backbone.cache_trunk(size=0)  # no cache
     plans = {}
     for pol in (policy, uncached):
         ep = Episode(HIGHWAY, SMALL)

@@ -115,9 +115,11 @@ def test_scores_success_and_aggregate():
     assert s["score_penalty"] == pytest.approx(0.6 * 0.6 * 0.9) and s["score_composed"] == pytest.approx(32.4)
     ok = {"route_id": "a", "family": "x", "status": "Completed", "scores": route_scores(100.0, {}, 0.0),
           "infractions": {"min_speed_infractions": ["90%"], "collisions_vehicle": []}, "driven_m": 500.0,
+          "route_length": 500.0, "outside_fraction": 0.0,
           "efficiency_checkpoints": [90.0, 2000.0], "comfort": 1.0, "comfort_physical": 1.0, "abilities": ["Merging"]}
     bad = {**ok, "route_id": "b", "family": "y", "status": "Failed - Agent got blocked", "scores": route_scores(40.0, {}, 0.0),
            "infractions": {"vehicle_blocked": ["x"]}, "efficiency_checkpoints": [50.0], "comfort": 0.5,
+           "route_length": 400.0, "outside_fraction": 0.1,
            "abilities": ["Merging", "Overtaking"]}
     assert succeeded(ok) and not succeeded(bad)
     assert not succeeded({**ok, "infractions": {"collisions_layout": ["x"]}})
@@ -128,6 +130,10 @@ def test_scores_success_and_aggregate():
     assert agg["abilities"]["Merging"]["success_rate"] == 50.0 and agg["abilities"]["Overtaking"]["success_rate"] == 0.0
     assert agg["infractions_per_km"]["vehicle_blocked"] == pytest.approx(1.0)
     assert set(agg["per_family"]) == {"x", "y"}
+    # Outside the lanes: 10 % of route b's 400 m (40 m) in the 500 m it drove, none of route a's 500 m: the share
+    # of the distance driven, not of the route's length.
+    assert agg["outside_share"] == pytest.approx(40 / 1000) and agg["per_family"]["y"]["outside_share"] == pytest.approx(0.08)
+    assert agg["per_family"]["x"]["outside_share"] == 0.0
 
 
 def test_efficiency_checkpoints():

@@ -24,7 +24,7 @@ import numpy as np
 from ..errors import InputError
 from ..labels import COMMANDS
 from .agents import KEYFRAME_TICKS, ConstantVelocityPolicy, ExpertPolicy, ModelPolicy, WaypointPolicy
-from .metrics import ABILITIES, aggregate
+from .metrics import ABILITIES, aggregate, outside_share
 from .route import COMMAND_MAPPINGS
 from .routes import digest, load_route_set
 from .sim import Episode, RouteBuildError
@@ -231,7 +231,10 @@ def drive(cfg: DriveConfig, log=print) -> dict:
             bar.set_postfix_str(f"{route.route_id} DS={rec['scores']['score_composed']:.0f} {rec['status']}")
         bar.close()
         records = [done[r.route_id] for r in routes]
-        results["planners"][name] = {"ident": meta, **aggregate(records)}
+        results["planners"][name] = {"ident": meta, **aggregate(records),
+                                     "per_route": {r["route_id"]: {"family": r["family"], "outside_share": outside_share([r]),
+                                                                   "driving_score": r["scores"]["score_composed"],
+                                                                   "status": r["status"]} for r in records}}
     (out / "results.json").write_text(json.dumps(results, indent=1))
     table = markdown(results)
     (out / "results.md").write_text(table)
@@ -243,8 +246,13 @@ def _f(v, digits=2):
     return "–" if v is None else f"{v:.{digits}f}"
 
 
+def _pct(share) -> str:
+    return "–" if share is None else f"{100 * share:.1f}"
+
+
 def markdown(results: dict) -> str:
-    """The paper's closed-loop table (DS, SR, Efficiency, Comfort), the multi-ability table and per family."""
+    """The paper's closed-loop table (DS, SR, Efficiency, Comfort), the multi-ability table, per family, and the
+    share of the distance driven outside the lanes per family and per route."""
     s = results["settings"]
     lines = [f"Closed loop on the synthetic world: route set `{s['route_set']}` ({s['routes']} routes, digest "
              f"{s['route_set_digest']}), planning every {s['plan_every']} ticks at 10 Hz, command `{s['command']}`.", "",
@@ -270,6 +278,24 @@ def markdown(results: dict) -> str:
             pf = m.get("per_family", {})
             lines.append(f"| {name} | " + " | ".join(f"{_f(pf[f]['driving_score'], 1)} / {_f(pf[f]['success_rate'], 0)}"
                                                     if f in pf else "–" for f in families) + " |")
+    lines += ["", "Share of the driven distance outside the lanes (%; the ego's centre off the route's lanes and junction "
+              "connectors), over all routes and per family:", "",
+              "| Method | all | " + " | ".join(families) + " |", "|---|---|" + "---|" * len(families)]
+    for name, m in results["planners"].items():
+        pf = m.get("per_family", {})
+        lines.append(f"| {name} | {_pct(m.get('outside_share'))} | "
+                     + " | ".join(_pct(pf[f].get("outside_share")) if f in pf else "–" for f in families) + " |")
+    route_ids = list(next(iter(results["planners"].values())).get("per_route", {})) if results["planners"] else []
+    if route_ids:
+        names = list(results["planners"])
+        lines += ["", "Per route: the share of the driven distance outside the lanes (%) / DS:", "",
+                  "| Route | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+        for rid in route_ids:
+            cells = []
+            for name in names:
+                r = results["planners"][name].get("per_route", {}).get(rid)
+                cells.append("–" if r is None else f"{_pct(r['outside_share'])} / {r['driving_score']:.0f}")
+            lines.append(f"| {rid} | " + " | ".join(cells) + " |")
     lines += ["", "Traffic_Signs has no routes: the synthetic world has no lights or signs. Numbers are not comparable "
               "with Bench2Drive's (flat-shaded renders, highway-env traffic)."]
     return "\n".join(lines) + "\n"

@@ -179,9 +179,18 @@ def route_efficiency(record: dict) -> float | None:
     return float(np.mean(vals)) if vals else None
 
 
+def outside_share(records: list[dict]) -> float | None:
+    """The share (0..1) of the distance the ego drove with its centre outside the drivable area (the route's
+    lanes and junction connectors) over ``records``: the distance outside over the distance driven. (The
+    penalty's ``outside_fraction`` divides by the route's length instead.)"""
+    driven = sum(r["driven_m"] for r in records)
+    return sum(r["outside_fraction"] * r["route_length"] for r in records) / driven if driven > 0 else None
+
+
 def aggregate(records: list[dict]) -> dict:
     """The benchmark over routes: DS, SR, efficiency, comfort (both variants), mean RC and IP, infractions per
-    km, wall time, plus the same per family and the success rate per ability."""
+    km, the share of the distance driven outside the lanes, wall time, plus the same per family and the
+    success rate per ability."""
     if not records:
         return {"routes": 0}
 
@@ -202,6 +211,7 @@ def aggregate(records: list[dict]) -> dict:
         "route_completion": mean([r["scores"]["score_route"] for r in records]),
         "infraction_penalty": mean([r["scores"]["score_penalty"] for r in records]),
         "driven_km": km,
+        "outside_share": outside_share(records),
         "infractions_per_km": {k: (v / km if km > 0 else None) for k, v in counts.items()},
         "infraction_counts": counts,
         "status": {s: sum(r["status"] == s for r in records) for s in sorted({r["status"] for r in records})},
@@ -218,6 +228,7 @@ def aggregate(records: list[dict]) -> dict:
     families = sorted({r["family"] for r in records})
     if len(families) > 1:
         out["per_family"] = {f: {k: v for k, v in aggregate([r for r in records if r["family"] == f]).items()
-                                 if k in ("routes", "driving_score", "success_rate", "efficiency", "comfort", "route_completion")}
+                                 if k in ("routes", "driving_score", "success_rate", "efficiency", "comfort", "route_completion",
+                                          "outside_share")}
                              for f in families}
     return out
