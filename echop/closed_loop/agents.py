@@ -17,7 +17,6 @@ Controls -> highway-env: acceleration = throttle x ``THROTTLE_ACCEL`` - brake x 
 
 from __future__ import annotations
 
-import hashlib
 from abc import ABC, abstractmethod
 
 import cv2
@@ -121,7 +120,7 @@ class ModelPolicy(WaypointPolicy):
         self.model, self.cfg, self.name = model.eval(), cfg, name
         self.reads_images = hasattr(model, "backbone")  # the ego-status MLP reads none
         if self.reads_images:  # each frame's image features serve three consecutive queues
-            model.backbone = FrameFeatureCache(model.backbone)
+            model.backbone.cache_trunk(size=4)
 
     def reset(self, ep: Episode) -> None:
         super().reset(ep)
@@ -208,22 +207,3 @@ def plan_from_infos(model, cfg, infos: list[dict]) -> np.ndarray:
     with torch.no_grad():
         out = model(batch)
     return out["traj"][0].cumsum(0).double().cpu().numpy()
-
-
-class FrameFeatureCache(torch.nn.Module):
-    """Memoises a backbone on its input: in closed loop every frame enters three consecutive temporal queues,
-    and its images (decoded from the same JPEG bytes) are identical each time, so the features are too. Keyed
-    by the exact bytes of the image tensor; the last ``size`` frames are kept."""
-
-    def __init__(self, backbone: torch.nn.Module, size: int = 4):
-        super().__init__()
-        self.backbone, self.size = backbone, size
-        self.cache: dict[bytes, object] = {}
-
-    def forward(self, img: torch.Tensor):
-        key = hashlib.sha1(img.detach().contiguous().numpy().tobytes()).digest() + bytes(str(tuple(img.shape)), "ascii")
-        if key not in self.cache:
-            self.cache[key] = self.backbone(img)
-            while len(self.cache) > self.size:
-                self.cache.pop(next(iter(self.cache)))
-        return self.cache[key]

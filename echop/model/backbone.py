@@ -1,4 +1,5 @@
-"""Image backbone: a torchvision ResNet whose C5 feeds a one-level FPN (SSR's configuration).
+"""Image backbone: a torchvision ResNet whose C5 feeds a one-level FPN (SSR's configuration; ``out_stage``
+picks an earlier, finer stage instead).
 
 Frozen as in SSR (spec architecture.md section 3): the stem and layer1 get no gradient (``frozen_stages``
 = 1), and every BatchNorm is frozen (no gradient, always evaluation statistics).
@@ -6,6 +7,8 @@ Frozen as in SSR (spec architecture.md section 3): the stem and layer1 get no gr
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,7 +19,7 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from .winograd import use_winograd
 
-C5_CHANNELS = {18: 512, 34: 512, 50: 2048, 101: 2048}
+STAGE_CHANNELS = {18: (64, 128, 256, 512), 34: (64, 128, 256, 512), 50: (256, 512, 1024, 2048), 101: (256, 512, 1024, 2048)}
 
 
 @dataclass(frozen=True)
@@ -25,15 +28,24 @@ class BackboneConfig:
     out_channels: int = 256
     pretrained: str | None = None  # path to a torchvision ImageNet state dict, e.g. resnet50-19c8e357.pth
     frozen_stages: int = 1  # stem + the first N ResNet stages get no gradient (mmdet's knob; SSR: 1, all 4: only the FPN trains)
+    out_stage: int = 4  # the ResNet stage whose output feeds the FPN: 4 = C5, stride 32 (SSR); 3 = C4, stride 16;
+    # 2 = C3, stride 8. Stages past it are not built.
+
+    @property
+    def stride(self) -> int:
+        """The feature map's stride in input pixels."""
+        return 4 * 2 ** (self.out_stage - 1)
 
 
 class Backbone(nn.Module):
-    """[B, N, 3, H, W] normalised images -> [B, N, C, H/32, W/32] features."""
+    """[B, N, 3, H, W] normalised images -> [B, N, C, H/s, W/s] features, s = ``cfg.stride`` (32 for C5)."""
 
     def __init__(self, cfg: BackboneConfig):
         super().__init__()
-        if cfg.depth not in C5_CHANNELS:
-            raise ValueError(f"backbone.depth must be one of {sorted(C5_CHANNELS)}, got {cfg.depth}")
+        if cfg.depth not in STAGE_CHANNELS:
+            raise ValueError(f"backbone.depth must be one of {sorted(STAGE_CHANNELS)}, got {cfg.depth}")
+        if not 1 <= cfg.out_stage <= 4:
+            raise ValueError(f"backbone.out_stage must be 1..4, got {cfg.out_stage}")
         resnet = getattr(torchvision.models, f"resnet{cfg.depth}")(weights=None)
         if cfg.pretrained:
             path = Path(cfg.pretrained)
@@ -49,8 +61,8 @@ class Backbone(nn.Module):
                 raise ValueError(f"{path} is not a torchvision resnet{cfg.depth} state dict "
                                  f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
         self.stem = nn.Sequential(resnet.conv1, resnet.bn1, resnet.relu, resnet.maxpool)
-        self.layers = nn.Sequential(resnet.layer1, resnet.layer2, resnet.layer3, resnet.layer4)
-        self.lateral = nn.Conv2d(C5_CHANNELS[cfg.depth], cfg.out_channels, 1)
+        self.layers = nn.Sequential(*(resnet.layer1, resnet.layer2, resnet.layer3, resnet.layer4)[: cfg.out_stage])
+        self.lateral = nn.Conv2d(STAGE_CHANNELS[cfg.depth][cfg.out_stage - 1], cfg.out_channels, 1)
         self.fpn = nn.Conv2d(cfg.out_channels, cfg.out_channels, 3, padding=1)
         for conv in (self.lateral, self.fpn):
             nn.init.xavier_uniform_(conv.weight)
@@ -65,6 +77,48 @@ class Backbone(nn.Module):
                 for p in m.parameters():
                     p.requires_grad_(False)
         self.inference_only, self.channels_last = False, False
+        self.trunk_cache: OrderedDict[bytes, torch.Tensor] | None = None  # set by cache_trunk
+        self.trunk_cache_size = 0
+
+    @property
+    def trunk_frozen(self) -> bool:
+        """Whether the ResNet trunk (stem and stages) gets no gradient: only the FPN trains."""
+        return not any(p.requires_grad for p in (*self.stem.parameters(), *self.layers.parameters()))
+
+    def cache_trunk(self, size: int) -> None:
+        """Memoise the trunk's output per frame (the six images of one sample), the ``size`` most recently used
+        frames. A keyframe enters three consecutive temporal queues (as history twice, as the current frame
+        once) and, in training, one more as the world model's future frame, and its images are the same each
+        time (decoded from the same bytes), so are the trunk's features: each frame's trunk runs once. Only the
+        current frame of a training step (training mode) may be augmented: it is looked up but never stored.
+        Exact while the trunk does not change: refused for a trunk that trains. Keyed by the bytes of the images."""
+        if not (self.trunk_frozen or self.inference_only):
+            raise ValueError("cache_trunk: the trunk trains (backbone.frozen_stages < 4), so its features change "
+                             "with every step; a cache would serve stale ones")
+        self.trunk_cache, self.trunk_cache_size = (OrderedDict(), size) if size > 0 else (None, 0)
+
+    def trunk(self, x: torch.Tensor) -> torch.Tensor:
+        """[B*N, 3, H, W] -> [B*N, C_stage, H/s, W/s]."""
+        return self.layers(self.stem(x))
+
+    def cached_trunk(self, images: torch.Tensor) -> torch.Tensor:
+        """The trunk of [B, N, 3, H, W] through the cache, frame by frame -> [B*N, C_stage, H/s, W/s]."""
+        cache = self.trunk_cache
+        keys = [hashlib.sha1(frame.detach().contiguous().cpu().numpy().tobytes()).digest() + bytes(str(tuple(frame.shape)), "ascii")
+                for frame in images]
+        feats = []
+        for frame, k in zip(images, keys):  # one frame at a time: its features do not depend on the rest of the batch
+            if k in cache:
+                cache.move_to_end(k)
+                feats.append(cache[k])
+                continue
+            feats.append(self.trunk(frame.contiguous(memory_format=torch.channels_last) if self.channels_last else frame))
+            if not self.training:  # (an augmented training frame never comes back)
+                cache[k] = feats[-1]
+        feats = torch.cat(feats)
+        while len(cache) > self.trunk_cache_size:
+            cache.popitem(last=False)
+        return feats
 
     def prepare_for_inference(self, channels_last: bool = True, winograd: bool = False) -> None:
         """Inference only, in place: fold every (frozen) BatchNorm into the convolution before it and, with
@@ -99,9 +153,13 @@ class Backbone(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         B, N = images.shape[:2]
-        x = images.flatten(0, 1)
-        if self.channels_last:
-            x = x.contiguous(memory_format=torch.channels_last)
-        x = self.layers(self.stem(x))  # [B*N, C5, H/32, W/32]
-        x = self.fpn(self.lateral(x))  # [B*N, C, H/32, W/32]
+        if self.trunk_cache is not None:
+            x = self.cached_trunk(images)  # [B*N, C_stage, H/s, W/s]
+        else:
+            x = images.flatten(0, 1)
+            if self.channels_last:
+                x = x.contiguous(memory_format=torch.channels_last)
+            x = self.trunk(x)
+        x = self.fpn(self.lateral(x))  # [B*N, C, H/s, W/s]
         return x.view(B, N, *x.shape[1:])
+
