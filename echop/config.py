@@ -52,6 +52,9 @@ class TrainConfig:
     keep_last: int = 3
     max_nonfinite: int = 5  # consecutive non-finite losses before training stops
     log_every: int = 10
+    trunk_cache: int = 0  # frames whose frozen-trunk features are kept (Backbone.cache_trunk: those that run in
+    # evaluation mode, the history and future frames; the current frame is looked up, never stored); 0: off. Needs
+    # frozen_stages=4.
 
 
 def preset(name: str) -> TrainConfig:
@@ -169,6 +172,8 @@ def _rules(c: TrainConfig):
         ("keep_last", c.keep_last >= 1, "an integer >= 1"),
         ("max_nonfinite", c.max_nonfinite >= 1, "an integer >= 1"),
         ("log_every", c.log_every >= 1, "an integer >= 1"),
+        ("trunk_cache", c.trunk_cache >= 0 and (c.trunk_cache == 0 or b.frozen_stages == 4 or c.planner != "echop"),
+         f"an integer >= 0, and 0 unless the whole trunk is frozen (model.backbone.frozen_stages=4, not {b.frozen_stages})"),
         ("optim.lr", o.lr > 0, "a number > 0"),
         ("optim.weight_decay", o.weight_decay >= 0, "a number >= 0"),
         ("optim.backbone_lr_mult", o.backbone_lr_mult >= 0, "a number >= 0"),
@@ -208,12 +213,15 @@ def _rules(c: TrainConfig):
         ("model.num_cams", m.num_cams == 6, "6 (the nuScenes rig)"),
         ("model.dropout", 0 <= m.dropout < 1, "a number in [0, 1)"),
         ("model.world_model_grad", 0 <= m.world_model_grad <= 1, "a number in [0, 1]"),
+        ("model.ego_dropout", 0 <= m.ego_dropout <= 1, "a number in [0, 1]"),
         ("model.loss.traj", m.loss.traj >= 0, "a number >= 0"),
         ("model.loss.futbev", m.loss.futbev >= 0, "a number >= 0"),
         ("model.loss.curbev", m.loss.curbev >= 0, "a number >= 0"),
+        ("model.loss.appearance", m.loss.appearance >= 0, "a number >= 0"),
         ("model.backbone.depth", b.depth in (18, 34, 50, 101), "18, 34, 50 or 101"),
         ("model.backbone.out_channels", b.out_channels == m.dim, f"equal to model.dim ({m.dim})"),
         ("model.backbone.frozen_stages", 0 <= b.frozen_stages <= 4, "an integer in 0..4"),
+        ("model.backbone.out_stage", 1 <= b.out_stage <= 4, "an integer in 1..4 (4: C5, as SSR)"),
     ]
 
 

@@ -80,6 +80,9 @@ def load_for_export(checkpoint: str, weights: str = "ema") -> tuple[EchoP, Train
     if not isinstance(model, EchoP):
         raise ExportError(f"{checkpoint} holds a {type(model).__name__}, not a camera model (EchoP/SSR): only those "
                           f"are exported")
+    if cfg.model.ego_in_head:
+        raise ExportError(f"{checkpoint} was trained with model.ego_in_head=true, whose head reads the ego status; the "
+                          f"exported step takes no ego status as input: export a model trained without it")
     return model.prepare_for_inference(winograd=False), cfg
 
 

@@ -119,11 +119,14 @@ def train(cfg: TrainConfig, resume: str | None = None, log=print) -> dict:
     model = build_model(cfg).to(device)
     if isinstance(model, EchoP):  # normalising statistics of a fresh run (a resumed one loads them with the weights)
         set_training_stats(model, dataset)
+        model.backbone.cache_trunk(cfg.trunk_cache)
     ema = build_model(cfg).to(device).eval()
     ema.load_state_dict(model.state_dict())
     for p in ema.parameters():
         p.requires_grad_(False)
-    opt = torch.optim.AdamW(param_groups(model, cfg), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+    # foreach: one kernel per step for all the tensors (PyTorch's default on GPUs; on the CPU it defaults to a loop over
+    # them, which gives the same numbers bit for bit and took a fifth of a tiny training step)
+    opt = torch.optim.AdamW(param_groups(model, cfg), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay, foreach=True)
     use_amp = device.type == "cuda" and cfg.amp != "none"
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp and cfg.amp == "fp16")
     step, epoch, in_epoch, best = 0, 0, 0, math.inf

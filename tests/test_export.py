@@ -72,3 +72,9 @@ def test_an_ego_status_checkpoint_is_refused(infos, tmp_path, capsys):
     ckpt = train(cfg, log=lambda *_: None)["last_checkpoint"]
     assert cli.main(["export", "--checkpoint", ckpt, "--out", str(tmp_path / "m.onnx")]) == 2
     assert "not a camera model" in capsys.readouterr().err and not (tmp_path / "m.onnx").exists()
+    # A camera model whose head reads the ego status (model.ego_in_head) is refused too: the step has no such input.
+    cfg = load("tiny", None, [f"train_infos={infos[2]['train']}", f"run_dir={tmp_path / 'head'}", "max_steps=1",
+                              "model.ego_in_head=true"])
+    ckpt = train(cfg, log=lambda *_: None)["last_checkpoint"]
+    assert cli.main(["export", "--checkpoint", ckpt, "--out", str(tmp_path / "h.onnx")]) == 2
+    assert "ego_in_head" in capsys.readouterr().err and not (tmp_path / "h.onnx").exists()

@@ -21,6 +21,7 @@ key                    shape                   meaning
 ``ego_fut_cmd``        [3]                     one-hot [right, left, straight]
 ``ego_his_trajs``      [2, 2]
 ``ego_lcf_feat``       [9]
+``lidar_height``       []                      the LiDAR's height above the ground (``lidar2ego`` z); training only
 =====================  ======================  =====================================================
 
 Queue (spec section 4.3): history candidates are the 3 previous keyframes; in training one is dropped
@@ -33,8 +34,9 @@ history never crosses a scene start and never contains a future image (SSR's cod
 from __future__ import annotations
 
 import io
+from collections import OrderedDict
 from dataclasses import dataclass
-from typing import TypedDict
+from typing import NotRequired, TypedDict
 
 import cv2
 import numpy as np
@@ -67,6 +69,7 @@ class PlanningSample(TypedDict):
     ego_his_trajs: torch.Tensor  # [2, 2]
     ego_lcf_feat: torch.Tensor  # [9]
     fut_valid_flag: torch.Tensor  # [] bool
+    lidar_height: NotRequired[torch.Tensor]  # [] (m); in training only
     token: str
     scene_token: str
     queue: list[int]  # info indices of the queue frames
@@ -87,6 +90,8 @@ class DataConfig:
     grid_mask_prob: float = 0.7
     on_corrupt: str = "fail"  # "fail": raise; "skip": drop the sample from its batch and count it
     wrap_yaw_delta: bool = False  # wrap the can_bus yaw delta [17] into [-180, 180) deg (False: BEVFormer's jumps)
+    image_cache: int = 0  # decoded frames (six images each) kept in memory, the most recently used, for the frames
+    # read without augmentation (history, future, and every frame in evaluation); 0: off
 
 
 class CorruptSample(EchopError, RuntimeError):
@@ -141,6 +146,7 @@ class PlanningDataset(Dataset):
         self.epoch = 0
         self.mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
         self.std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
+        self.decoded: OrderedDict[str, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()  # cfg.image_cache
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -188,6 +194,20 @@ class PlanningDataset(Dataset):
 
     # ---------------------------------------------------------------------------------- images
     def _load_images(self, info: dict, rng: np.random.Generator | None, sample_token: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """[N, 3, H, W] normalised, zero-padded images and [N, 4, 4] lidar2img of one frame; ``rng``: augment.
+        Frames read without augmentation come from the ``image_cache`` when they are in it (the same tensors)."""
+        if rng is not None or self.cfg.image_cache <= 0:
+            return self._decode(info, rng, sample_token)
+        key = info["token"]
+        if key in self.decoded:
+            self.decoded.move_to_end(key)
+        else:
+            self.decoded[key] = self._decode(info, None, sample_token)
+            while len(self.decoded) > self.cfg.image_cache:
+                self.decoded.popitem(last=False)
+        return self.decoded[key]
+
+    def _decode(self, info: dict, rng: np.random.Generator | None, sample_token: str) -> tuple[torch.Tensor, torch.Tensor]:
         W, H = self.cfg.image_size
         pad_h = -(-H // self.cfg.pad_divisor) * self.cfg.pad_divisor
         pad_w = -(-W // self.cfg.pad_divisor) * self.cfg.pad_divisor
@@ -239,7 +259,8 @@ class PlanningDataset(Dataset):
         f_img, f_l2i = (imgs[-1], l2is[-1]) if j is None else self._load_images(self.infos[j], None, info["token"])
         cans = self.queue_can_bus(queue + [index if j is None else j])  # SSR's queue [h1, h2, current, future]
         cans, f_can = cans[:-1], cans[-1]
-        return PlanningSample(**{
+        extra = {"lidar_height": torch.tensor(float(info["lidar2ego_translation"][2]))} if self.train else {}
+        return PlanningSample(**extra, **{
             "img": torch.stack(imgs), "lidar2img": torch.stack(l2is),
             "can_bus": torch.from_numpy(cans).float(), "prev_exists": torch.tensor(prev_exists),
             "future_img": f_img, "future_lidar2img": f_l2i, "future_can_bus": torch.from_numpy(f_can).float(),

@@ -15,6 +15,12 @@ from torch import nn
 from .deformable_attention import IMPLEMENTATIONS, exporting, ms_deform_attn, ms_deform_attn_gather
 
 
+# can_bus entries that carry the ego's motion (spec 4.1): translation since the previous frame [0:3],
+# acceleration [7:10], rotation rate [10:13], velocity [13:16] and the yaw change [17]; the pose [3:7] and the
+# heading [16] are absolute.
+EGO_MOTION = (0, 1, 2, 7, 8, 9, 10, 11, 12, 13, 14, 15, 17)
+
+
 def softmax_over_points(logits: torch.Tensor) -> torch.Tensor:
     """logits [B, Q, *groups, P] -> ``logits.softmax(-1)``, the weights of each group's points, computed over the
     transposed view [B, Q, P, groups]: PyTorch's softmax over the last dimension is slow for a few (4 or 8)
@@ -267,10 +273,16 @@ class BEVEncoder(nn.Module):
             raise ValueError("set_can_bus_stats needs an encoder built with can_bus_norm=True (model.can_bus_norm)")
         self.can_bus_mean.copy_(mean), self.can_bus_std.copy_(std)
 
-    def can_bus_embedding(self, can_bus: torch.Tensor) -> torch.Tensor:
-        """[B, 18] -> [B, C], added to every BEV query."""
+    def can_bus_embedding(self, can_bus: torch.Tensor, hide_motion: torch.Tensor | None = None) -> torch.Tensor:
+        """[B, 18] -> [B, C], added to every BEV query. ``hide_motion`` [B] bool (None: none): those samples' ego
+        motion entries (``EGO_MOTION``) enter as zeros (after standardising, with ``can_bus_norm``: the training
+        mean), as if unknown."""
         if self.can_bus_norm:
             can_bus = (can_bus - self.can_bus_mean) / self.can_bus_std
+        if hide_motion is not None:
+            motion = torch.zeros(18, dtype=torch.bool, device=can_bus.device)
+            motion[list(EGO_MOTION)] = True
+            can_bus = can_bus.masked_fill(hide_motion[:, None] & motion, 0.0)
         return self.can_bus_mlp(can_bus)
 
     def positional(self) -> torch.Tensor:
@@ -278,14 +290,19 @@ class BEVEncoder(nn.Module):
         return torch.cat([self.col_embed[None].expand(self.bev_h, -1, -1), self.row_embed[:, None].expand(-1, self.bev_w, -1)],
                          -1).flatten(0, 1)
 
+    def cell_centres(self) -> torch.Tensor:
+        """[HW, 2] (x, y) of every cell's centre, ``lidar`` frame (m)."""
+        x0, y0, _, x1, y1, _ = self.pc_range
+        return self.ref_2d * self.ref_2d.new_tensor([x1 - x0, y1 - y0]) + self.ref_2d.new_tensor([x0, y0])
+
     def pillars_in_cameras(self, lidar2img: torch.Tensor, image_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
         """Project the pillar points of every cell: normalised image points [B, N, HW, Z, 2] and visibility [B, N, HW].
         Outside autocast, in lidar2img's dtype, as BEVFormer's ``point_sampling`` (``force_fp32``): under bf16
         autocast the projection would be a bf16 product, its pixel coordinates near 1 000 good to 4 px."""
         with torch.autocast(lidar2img.device.type, enabled=False):
-            x0, y0, z0, x1, y1, z1 = self.pc_range
+            _, _, z0, _, _, z1 = self.pc_range
             zs = z0 + (torch.arange(self.num_z, device=lidar2img.device) + 0.5) / self.num_z * (z1 - z0)
-            xy = self.ref_2d * self.ref_2d.new_tensor([x1 - x0, y1 - y0]) + self.ref_2d.new_tensor([x0, y0])  # [HW, 2] lidar
+            xy = self.cell_centres()  # [HW, 2] lidar
             pts = torch.cat([xy[:, None].expand(-1, self.num_z, 2), zs[None, :, None].expand(xy.shape[0], -1, 1),
                              torch.ones(xy.shape[0], self.num_z, 1, device=xy.device)], -1)  # [HW, Z, 4]
             cam = torch.einsum("bnij,hzj->bnhzi", lidar2img, pts)  # [B, N, HW, Z, 4]
@@ -296,11 +313,13 @@ class BEVEncoder(nn.Module):
             return uv, ok.any(-1)
 
     def forward(self, feats: torch.Tensor, lidar2img: torch.Tensor, can_bus: torch.Tensor, image_hw: tuple[int, int],
-                prev_bev: torch.Tensor | None = None, prev_valid: torch.Tensor | None = None) -> torch.Tensor:
+                prev_bev: torch.Tensor | None = None, prev_valid: torch.Tensor | None = None,
+                hide_motion: torch.Tensor | None = None) -> torch.Tensor:
         """feats [B, N, C, Hf, Wf]; lidar2img [B, N, 4, 4]; can_bus [B, 18] (with temporal deltas);
         image_hw: padded input size; prev_bev [B, HW, C] or None; prev_valid [B] bool or None (all valid):
-        samples marked False are encoded without the previous BEV (BEVFormer drops it at a scene start).
-        Returns the BEV [B, HW, C]."""
+        samples marked False are encoded without the previous BEV (BEVFormer drops it at a scene start);
+        hide_motion [B] bool or None: samples whose ego motion the can_bus embedding does not see
+        (``can_bus_embedding``; the previous BEV is still aligned with it). Returns the BEV [B, HW, C]."""
         B = feats.shape[0]
         if prev_bev is not None and prev_valid is not None and not exporting():
             if not bool(prev_valid.any()):
@@ -308,7 +327,7 @@ class BEVEncoder(nn.Module):
             elif bool(prev_valid.all()):
                 prev_valid = None
         feats = feats + (self.cams_embeds[None, :, :, None, None] + self.level_embed[None, None, :, None, None])
-        query = self.bev_embedding[None].expand(B, -1, -1) + self.can_bus_embedding(can_bus)[:, None]
+        query = self.bev_embedding[None].expand(B, -1, -1) + self.can_bus_embedding(can_bus, hide_motion)[:, None]
         pos = self.positional()[None].expand(B, -1, -1)
         ref_cam, visible = self.pillars_in_cameras(lidar2img, image_hw)
         shift = self.ego_shift(can_bus)

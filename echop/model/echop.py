@@ -16,11 +16,13 @@ from torch.nn import functional as F
 from ..data.infos import PC_RANGE
 from .backbone import Backbone, BackboneConfig
 from .bev_encoder import BEVEncoder
+from .ground_appearance import GroundAppearance
 from .planner import WaypointDecoder, WaypointQueries, select_command, trajectory_loss
 from .scene_tokens import SceneEncoder
 from .world_model import WorldModel
 
 REVERSED_COMMAND = (1, 0, 2)  # right <-> left, straight kept (the echo pass)
+EGO_STATUS_DIM = 9 + 4 + 9  # can_bus[7:16], ego_his_trajs [2, 2], ego_lcf_feat [9] (ModelConfig.ego_in_head)
 
 
 @dataclass(frozen=True)
@@ -28,6 +30,7 @@ class LossWeights:
     traj: float = 1.0
     futbev: float = 0.5
     curbev: float = 0.1
+    appearance: float = 0.0  # the BEV reconstructs the cameras' ground colour (ground_appearance.py); 0 = as released
 
 
 @dataclass(frozen=True)
@@ -64,6 +67,12 @@ class ModelConfig:
     can_bus_norm: bool = False  # standardise can_bus by the training set's statistics (False: raw, as BEVFormer)
     world_model_grad: float = 1.0  # share of the BEV losses' gradient that reaches the planner and the encoder
     # through the world model's inputs (S_t, the trajectory, B_t): 1 = SSR/EchoP as released, 0 = stop-gradient
+    ego_in_head: bool = False  # VAD's ego_lcf_feat option: the waypoint regression MLP also reads the ego status
+    # (EGO_STATUS_DIM: can_bus acceleration, rotation rate and velocity, ego_his_trajs, ego_lcf_feat; the ego-status
+    # MLP's inputs but the command); False = SSR, whose head reads no ego status
+    ego_dropout: float = 0.0  # training only: the probability per sample that the current frame's can_bus
+    # embedding does not see the ego's motion (bev_encoder.EGO_MOTION) and, with ego_in_head, the head no ego
+    # status, so that the plan cannot rest on ego status alone (the AD-MLP / BEV-Planner lesson); 0 = as released
     loss: LossWeights = field(default_factory=LossWeights)
 
     @property
@@ -78,11 +87,12 @@ def paper() -> ModelConfig:
 
 
 def tiny() -> ModelConfig:
-    """A CPU-sized model for tests and the demo: ResNet-18 frozen (only the FPN trains), 128x64 images, a
-    16x16 BEV, one layer per stage. 128 channels keep the ego status that can_bus_mlp's random features
-    pass on at initialisation (a linear readout of the plan from its output: 1.01 m val L2, 1.53 m at 32
-    channels). The short-budget flags (``config.SHORT_BUDGET``) are on; the paper preset keeps them off."""
-    return ModelConfig(backbone=BackboneConfig(depth=18, out_channels=128, frozen_stages=4), image_size=(128, 64), dim=128,
+    """A CPU-sized model for tests and the demo: ResNet-18 frozen (only the FPN trains) read at C3 (stride 8,
+    16 x 8 cells per camera), 128x64 images, a 16x16 BEV, one layer per stage. 128 channels keep the ego status
+    that can_bus_mlp's random features pass on at initialisation (a linear readout of the plan from its output:
+    1.01 m val L2, 1.53 m at 32 channels). The short-budget flags (``config.SHORT_BUDGET``) are on; the paper
+    preset keeps them off."""
+    return ModelConfig(backbone=BackboneConfig(depth=18, out_channels=128, frozen_stages=4, out_stage=2), image_size=(128, 64), dim=128,
                        heads=4, ffn=256, bev_h=16, bev_w=16, encoder_layers=1, tsa_points=2, sca_points=4, pillar_heights=2,
                        num_tokens=8, latent_layers=1, world_model_layers=1, dropout=0.0,
                        traj_norm=True, can_bus_norm=True, world_model_grad=0.0)
@@ -105,27 +115,46 @@ class EchoP(nn.Module):
         self.scene = SceneEncoder(cfg.dim, cfg.heads, cfg.ffn, cfg.num_tokens, cfg.latent_layers, cfg.num_commands,
                                   cfg.tokenlearner_faithful_view)
         self.waypoints = WaypointQueries(cfg.dim, cfg.num_commands, cfg.steps)
-        self.decoder = WaypointDecoder(cfg.dim, cfg.heads, cfg.ffn, cfg.num_commands, cfg.steps, cfg.traj_norm)
+        self.decoder = WaypointDecoder(cfg.dim, cfg.heads, cfg.ffn, cfg.num_commands, cfg.steps, cfg.traj_norm,
+                                       EGO_STATUS_DIM if cfg.ego_in_head else 0)
         # Training only: the world model (SSR) and, for EchoP, the echo pass's own parts.
         self.world = WorldModel(cfg.dim, cfg.heads, cfg.ffn, cfg.num_tokens, cfg.steps, cfg.world_model_layers)
         self.echo_waypoints = WaypointQueries(cfg.dim, cfg.num_commands, cfg.steps) if cfg.echo_new_waypoint_queries else None
         self.echo_world = None if cfg.echo_shared_world_model else WorldModel(
             cfg.dim, cfg.heads, cfg.ffn, cfg.num_tokens, cfg.steps, cfg.world_model_layers)
+        self.appearance = GroundAppearance(cfg.dim) if cfg.loss.appearance > 0 else None
         self.register_buffer("reverse", torch.tensor(REVERSED_COMMAND), persistent=False)
 
-    TRAINING_ONLY = ("world", "echo_waypoints", "echo_world")
+    TRAINING_ONLY = ("world", "echo_waypoints", "echo_world", "appearance")
 
     # ------------------------------------------------------------------------------------------ stages
     def bev(self, img: torch.Tensor, lidar2img: torch.Tensor, can_bus: torch.Tensor,
-            prev_bev: torch.Tensor | None, prev_exists: torch.Tensor | None = None) -> torch.Tensor:
+            prev_bev: torch.Tensor | None, prev_exists: torch.Tensor | None = None,
+            hide_motion: torch.Tensor | None = None) -> torch.Tensor:
         """img [B, N, 3, H, W], lidar2img [B, N, 4, 4], can_bus [B, 18], prev_bev [B, HW, C] or None,
-        prev_exists [B] bool (None: all) -> BEV [B, HW, C]."""
-        return self.encoder(self.backbone(img), lidar2img, can_bus, img.shape[-2:], prev_bev, prev_exists)
+        prev_exists [B] bool (None: all), hide_motion [B] bool (None: none; ``ego_dropout``) -> BEV [B, HW, C]."""
+        return self.encoder(self.backbone(img), lidar2img, can_bus, img.shape[-2:], prev_bev, prev_exists, hide_motion)
 
-    def plan(self, bev: torch.Tensor, cmd: torch.Tensor, queries: WaypointQueries) -> tuple[torch.Tensor, ...]:
-        """BEV + command -> all trajectories [B, N_c, N_t, 2] and the scene tokens S, S_pos [B, N_s, C]."""
+    def plan(self, bev: torch.Tensor, cmd: torch.Tensor, queries: WaypointQueries,
+             ego: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
+        """BEV + command (+ the ego status [B, EGO_STATUS_DIM], required with ``ego_in_head``) -> all
+        trajectories [B, N_c, N_t, 2] and the scene tokens S, S_pos [B, N_s, C]."""
+        if self.cfg.ego_in_head and ego is None:
+            raise ValueError("this model's head reads the ego status (model.ego_in_head): pass it (EchoP.ego_status)")
         s, s_pos = self.scene(bev, self.encoder.positional()[None], cmd)
-        return self.decoder(queries, s, s_pos), s, s_pos
+        return self.decoder(queries, s, s_pos, ego if self.cfg.ego_in_head else None), s, s_pos
+
+    def unknown_ego(self, bev: torch.Tensor) -> torch.Tensor | None:
+        """The echo pass's ego status (``ego_in_head``): zeros, as unknown; the future frame's is not observed."""
+        return bev.new_zeros(bev.shape[0], EGO_STATUS_DIM) if self.cfg.ego_in_head else None
+
+    def ego_status(self, batch: dict, hide: torch.Tensor | None = None) -> torch.Tensor | None:
+        """The head's ego status [B, EGO_STATUS_DIM] (``ego_in_head``; else None), zero for the samples ``hide``
+        [B] marks: can_bus acceleration, rotation rate and velocity [7:16], ego_his_trajs [4], ego_lcf_feat [9]."""
+        if not self.cfg.ego_in_head:
+            return None
+        ego = torch.cat([batch["can_bus"][:, -1, 7:16], batch["ego_his_trajs"].flatten(1), batch["ego_lcf_feat"]], -1)
+        return ego if hide is None else ego.masked_fill(hide[:, None], 0.0)
 
     @torch.no_grad()
     def history_bev(self, img: torch.Tensor, lidar2img: torch.Tensor, can_bus: torch.Tensor,
@@ -158,8 +187,12 @@ class EchoP(nn.Module):
         cmd = batch["ego_fut_cmd"].argmax(-1)  # [B]
         exists = batch["prev_exists"]  # [B, Q]: False at a scene start (BEVFormer's prev_bev_exists)
         prev_bev = self.history_bev(batch["img"][:, :-1], batch["lidar2img"][:, :-1], batch["can_bus"][:, :-1], exists[:, :-1])
-        bev = self.bev(batch["img"][:, -1], batch["lidar2img"][:, -1], batch["can_bus"][:, -1], prev_bev, exists[:, -1])  # B_t
-        trajs, s, _ = self.plan(bev, cmd, self.waypoints)
+        hide = None
+        if self.training and self.cfg.ego_dropout > 0:  # the ego-status shortcut taken away for some samples
+            hide = torch.rand(cmd.shape[0], device=cmd.device) < self.cfg.ego_dropout  # [B]
+        bev = self.bev(batch["img"][:, -1], batch["lidar2img"][:, -1], batch["can_bus"][:, -1], prev_bev, exists[:, -1],
+                       hide)  # B_t
+        trajs, s, _ = self.plan(bev, cmd, self.waypoints, self.ego_status(batch, hide))
         traj = select_command(trajs, cmd)
         out = {"trajs": trajs, "traj": traj, "bev": bev}
         if not self.training:
@@ -176,26 +209,31 @@ class EchoP(nn.Module):
         # Future -> Current (the echo pass, EchoP only): reversed command, shared modules.
         if self.cfg.cfc:
             rev = self.reverse[cmd]
-            echo_trajs, echo_s, _ = self.plan(fut_pred, rev, self.echo_waypoints or self.waypoints)
+            echo_trajs, echo_s, _ = self.plan(fut_pred, rev, self.echo_waypoints or self.waypoints, self.unknown_ego(bev))
             world = self.echo_world or self.world
             cur_pred = world(echo_s, select_command(echo_trajs, rev), original=fut_pred)
             losses["curbev"] = F.mse_loss(cur_pred, bev.detach())
-        losses["total"] = (w.traj * losses["traj"] + w.futbev * losses["futbev"]
-                           + w.curbev * losses.get("curbev", torch.zeros((), device=bev.device)))
+        # Label-free: the BEV reproduces what the cameras see on the ground (a departure; off as released).
+        if self.appearance is not None:
+            losses["appearance"] = self.appearance(bev, batch["img"][:, -1], batch["lidar2img"][:, -1], self.encoder.cell_centres(),
+                                                   batch["lidar_height"], self.cfg.image_size)
+        zero = torch.zeros((), device=bev.device)
+        losses["total"] = (w.traj * losses["traj"] + w.futbev * losses["futbev"] + w.curbev * losses.get("curbev", zero)
+                           + w.appearance * losses.get("appearance", zero))
         out["losses"] = losses
         return out
 
     @torch.no_grad()
-    def consistency(self, bev: torch.Tensor, cmd: torch.Tensor) -> torch.Tensor:
+    def consistency(self, bev: torch.Tensor, cmd: torch.Tensor, ego: torch.Tensor | None = None) -> torch.Tensor:
         """The paper's temporal-consistency metric L_curbev [B] for any checkpoint, from the current BEV
-        [B, HW, C] of a forward pass and the command [B]: run the cycle Current -> Future -> Current without
-        gradient and compare the echo with B_t. A model trained without CFC runs the echo with its own
-        (forward) waypoint queries and world model."""
-        trajs, s, _ = self.plan(bev, cmd, self.waypoints)
+        [B, HW, C] of a forward pass, the command [B] (and, with ``ego_in_head``, ``ego_status``): run the cycle
+        Current -> Future -> Current without gradient and compare the echo with B_t. A model trained without CFC
+        runs the echo with its own (forward) waypoint queries and world model."""
+        trajs, s, _ = self.plan(bev, cmd, self.waypoints, ego)
         fut = self.world(s, select_command(trajs, cmd), original=bev)
         rev = self.reverse[cmd]
         queries = self.echo_waypoints if (self.cfg.cfc and self.echo_waypoints is not None) else self.waypoints
-        echo_trajs, echo_s, _ = self.plan(fut, rev, queries)
+        echo_trajs, echo_s, _ = self.plan(fut, rev, queries, self.unknown_ego(bev))
         cur = (self.echo_world or self.world)(echo_s, select_command(echo_trajs, rev), original=fut)
         return ((cur - bev) ** 2).mean(dim=(1, 2))
 

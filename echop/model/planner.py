@@ -32,10 +32,13 @@ class WaypointDecoder(nn.Module):
     (False): all modes then start near 0 m, about 20x below the targets, and Adam, which moves a weight by
     about lr per step, needs thousands of steps before the modes turn apart."""
 
-    def __init__(self, dim: int, heads: int, ffn: int, num_commands: int, steps: int, normalized: bool = False):
+    def __init__(self, dim: int, heads: int, ffn: int, num_commands: int, steps: int, normalized: bool = False,
+                 ego_dim: int = 0):
+        """``ego_dim`` > 0: the regression MLP also reads an ego-status vector of that size, concatenated to each
+        query's output (VAD's ``ego_lcf_feat`` option; SSR: 0)."""
         super().__init__()
         self.cross = AttentionLayer(dim, heads, ffn)
-        self.regress = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, 2))
+        self.regress = nn.Sequential(nn.Linear(dim + ego_dim, dim), nn.ReLU(), nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, 2))
         self.num_commands, self.steps, self.normalized = num_commands, steps, normalized
         if normalized:
             self.register_buffer("offset_mean", torch.zeros(num_commands, steps, 2))
@@ -47,10 +50,13 @@ class WaypointDecoder(nn.Module):
             raise ValueError("set_offset_stats needs a decoder built with normalized=True (model.traj_norm)")
         self.offset_mean.copy_(mean), self.offset_std.copy_(std)
 
-    def forward(self, queries: WaypointQueries, s: torch.Tensor, s_pos: torch.Tensor) -> torch.Tensor:
+    def forward(self, queries: WaypointQueries, s: torch.Tensor, s_pos: torch.Tensor, ego: torch.Tensor | None = None) -> torch.Tensor:
+        """s, s_pos [B, N_s, C]; ego [B, ego_dim] or None -> offsets [B, N_c, N_t, 2]."""
         content, pos = queries()
         B = s.shape[0]
         x = self.cross(content[None].expand(B, -1, -1), pos[None], memory=s, memory_pos=s_pos)  # [B, N_c*N_t, C]
+        if ego is not None:
+            x = torch.cat([x, ego[:, None].expand(-1, x.shape[1], -1).to(x.dtype)], -1)  # [B, N_c*N_t, C + ego_dim]
         out = self.regress(x).view(B, self.num_commands, self.steps, 2)
         return out * self.offset_std + self.offset_mean if self.normalized else out  # metres
 
