@@ -46,12 +46,12 @@ def ablate(preset: str, out_dir: str, overrides: list[str], only: list[str] | No
         summary = train(cfg, log=log)
         results[name] = evaluate(summary["last_checkpoint"], cfg.val_infos, str(Path(cfg.run_dir) / "eval"), log=lambda *_: None)
     lines = ["| configuration | L2 avg UniAD (m) | CR avg UniAD (%) | L2 avg VAD (m) | CR avg VAD (%) | L_curbev | "
-             "plan spread | final x right / left (m) | BEV spread |", "|---|---|---|---|---|---|---|---|---|"]
+             "plan spread | final x right / left (m) | BEV spread | camera reliance |", "|---|---|---|---|---|---|---|---|---|---|"]
     for name, m in results.items():
         u, v, p = m["model"]["uniad"], m["model"]["vad"], m["plan"]
         turns = " / ".join("–" if p["final_x"][c]["plan"] is None else f"{p['final_x'][c]['plan']:+.2f}" for c in ("right", "left"))
         lines.append(f"| {name} | {u['L2']['avg']:.3f} | {u['CR']['avg']:.2f} | {v['L2']['avg']:.3f} | {v['CR']['avg']:.2f} "
-                     f"| {m['L_curbev']:.4f} | {p['spread']:.2f} | {turns} | {m['bev_spread']:.3f} |")
+                     f"| {m['L_curbev']:.4f} | {p['spread']:.2f} | {turns} | {m['bev_spread']:.3f} | {m['camera']['reliance']:.2f} |")
     table = "\n".join(lines)
     (out / "ablations.md").write_text(table + "\n")
     (out / "ablations.json").write_text(json.dumps(results, indent=1))

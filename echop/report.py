@@ -97,6 +97,21 @@ def _plans(results: dict) -> str:
     return "\n".join(lines)
 
 
+def _cameras(results: dict) -> str:
+    """The camera-reliance diagnostic of echop eval (``camera``) for each camera model."""
+    lines = ["| method | L2 avg UniAD, own images (m) | another sample's images (m) | blank images (m) | camera reliance "
+             "(another / own) | reliance per command |", "|---|---|---|---|---|---|"]
+    for name in METHODS:
+        where, c = f"{name} metrics", f"runs.{name}.metrics.camera"
+        cells = [f"{number(results, f'{c}.{v}.l2_avg_uniad', where):.3f}" for v in ("own", "other", "blank")]
+        cells.append(f"{number(results, f'{c}.reliance', where):.2f}")
+        scored = results["runs"][name]["metrics"]["camera"]["own"].get("per_command", {})  # the commands with samples
+        cells.append(", ".join(f"{cmd} {number(results, f'{c}.reliance_per_command.{cmd}', where):.2f}"
+                               for cmd in COMMANDS if cmd in scored))
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def _departures(results: dict) -> str:
     """The settings in which the trained camera models depart from the paper's, and why."""
     seen = {}
@@ -214,6 +229,15 @@ def render(results: dict, out: Path) -> str:
         "whose GT turns right and left (x < 0) for those that turn left.",
         "",
         _plans(results),
+        "",
+        "### Do the planners use their cameras?",
+        "",
+        "Each validation sample planned again with the images of another validation sample (that sample's whole "
+        "temporal queue, from another scene, under a fixed permutation; its own ego status, command and calibration "
+        "kept), and with blank images (no camera signal). A planner that plans from ego status and the command "
+        "alone scores the same with another sample's images: a camera reliance of 1.",
+        "",
+        _cameras(results),
         "",
         "### Settings",
         "",

@@ -144,12 +144,13 @@ def ensure_trained(name: str, tcfg, log=print) -> dict:
 
 
 def ensure_evaluated(name: str, ckpt: Path, val: Path, out: Path, log=print) -> dict:
-    """``echop eval`` of ``ckpt`` (EMA weights) on ``val`` into ``out``; reused while the checkpoint is the same."""
+    """``echop eval`` of ``ckpt`` (EMA weights) on ``val`` into ``out``; reused while the checkpoint is the same
+    (and the metrics hold the camera-reliance diagnostic)."""
     from .evaluate import evaluate
 
     path = out / "metrics.json"
     metrics = read_json(path)
-    if metrics is not None and metrics.get("checkpoint") == str(ckpt):
+    if metrics is not None and metrics.get("checkpoint") == str(ckpt) and "camera" in metrics:  # (older: no diagnostic)
         log(f"[eval] {name}: reusing {path}")
         return metrics
     log(f"[eval] {name}: {ckpt}")

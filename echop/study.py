@@ -1,7 +1,7 @@
 """``echop study``: the paper's central ablation, CFC on or off, over several seeds.
 
 SSR (no cycle, SSR's own λ_futbev = 1.0) and EchoP are trained with the same budget for each seed on a
-synthetic dataset, evaluated on its val split (both protocols, L_curbev, BEV spread), and compared in one
+synthetic dataset, evaluated on its val split (both protocols, L_curbev, BEV spread, the camera-reliance diagnostic), and compared in one
 table: the mean ± standard deviation over seeds of each model, and the paired difference EchoP − SSR
 seed by seed (same data, same seed, same budget), with its mean ± standard deviation. Every stage is
 reused or resumed on a re-run (``echop.stages``), so an interrupted study continues where it stopped.
@@ -22,10 +22,13 @@ from .errors import InputError
 from .stages import VERSION, check_settings, drop_stale_runs, ensure_dataset, ensure_evaluated, ensure_infos, ensure_trained
 
 MODELS = {"SSR": ABLATIONS["SSR (no CFC, λ_futbev=1.0)"], "EchoP": ABLATIONS["EchoP (CFC)"]}
-# (label, path in metrics.json, format); lower is better for each.
+# (label, path in metrics.json, format); lower is better for each but the camera reliance.
 METRICS = (("L2 avg UniAD (m)", "model.uniad.L2.avg", "{:.3f}"), ("L2 avg VAD (m)", "model.vad.L2.avg", "{:.3f}"),
            ("CR avg UniAD (%)", "model.uniad.CR.avg", "{:.3f}"), ("CR avg VAD (%)", "model.vad.CR.avg", "{:.3f}"),
-           ("L_curbev", "L_curbev", "{:.4f}"), ("BEV spread", "bev_spread", "{:.3f}"))
+           ("L_curbev", "L_curbev", "{:.4f}"), ("BEV spread", "bev_spread", "{:.3f}"),
+           ("L2 avg UniAD, another sample's images (m)", "camera.other.l2_avg_uniad", "{:.3f}"),
+           ("L2 avg UniAD, blank images (m)", "camera.blank.l2_avg_uniad", "{:.3f}"),
+           ("camera reliance (another sample's images / own; higher: the plan uses the cameras more)", "camera.reliance", "{:.3f}"))
 
 
 @dataclass(frozen=True)
@@ -82,7 +85,7 @@ def summarise(evals: dict[int, dict[str, dict]]) -> dict:
 
 def table(summary: dict) -> str:
     seeds = next(iter(summary.values()))["seeds"]
-    head = ("| metric (lower is better) | SSR mean ± std | EchoP mean ± std | "
+    head = ("| metric | SSR mean ± std | EchoP mean ± std | "
             + " | ".join(f"EchoP − SSR, seed {s}" for s in seeds) + " | EchoP − SSR mean ± std | EchoP lower in |")
     lines = [head, "|" + "---|" * (5 + len(seeds))]
     for label, _, fmt in METRICS:

@@ -23,6 +23,11 @@ def _metrics(l2_scale: float, curbev: float) -> dict:
     return {"model": aggregate(l2, col, valid), "constant_velocity": aggregate(2 * l2, col, valid),
             "per_command": {c: aggregate(l2, col, valid & (cmds == k)) for k, c in enumerate(COMMANDS)},
             "L_curbev": curbev, "bev_spread": 0.5, "num_infos": 4, "agents_per_keyframe": 3.25,
+            "camera": None if curbev is None else {
+                "own": {"l2_avg_uniad": 4 * l2_scale, "per_command": {"right": 4 * l2_scale, "left": 4 * l2_scale}},
+                "other": {"l2_avg_uniad": 6 * l2_scale, "per_command": {"right": 8 * l2_scale, "left": 4 * l2_scale}},
+                "blank": {"l2_avg_uniad": 10 * l2_scale, "per_command": {"right": 10 * l2_scale, "left": 10 * l2_scale}},
+                "reliance": 1.5, "reliance_per_command": {"right": 2.0, "left": 1.0}},
             "plan": {"spread": 0.8, "spread_forward": 0.7,
                      "final_x": {"right": {"samples": 1, "plan": 4.5, "gt": 5.0}, "left": {"samples": 1, "plan": -3.0, "gt": -5.5},
                                  "straight": {"samples": 2, "plan": 0.1, "gt": 0.0}}}}
@@ -64,6 +69,7 @@ def test_report_holds_the_numbers(results, tmp_path):
     assert "3.25 scored agents" in text and "collides in 0, 1 and 0 of 4 samples" in text
     assert "| SSR | 0.80 | +4.50 m (+5.00 m, 1 samples) | -3.00 m (-5.50 m, 1 samples) |" in text
     assert "| `model.traj_norm` | True | False | modes start at the mean |" in text
+    assert "| EchoP | 0.400 | 0.600 | 1.000 | 1.50 | right 2.00, left 1.00 |" in text  # the camera-reliance diagnostic
     # EchoP 0.40 m against constant velocity 0.80 m (0.50x) and the ego-status MLP 0.20 m (2.00x).
     assert "SSR reaches 1.00x and EchoP 0.50x; against the ego-status MLP (0.20 m), 4.00x and 2.00x." in text
 
@@ -76,6 +82,8 @@ def test_report_holds_the_numbers(results, tmp_path):
     ("runs.SSR.metrics.per_command.left.uniad.L2.avg", "SSR metrics, command left: .*L2.avg"),
     ("runs.SSR.train_seconds", "'runs.SSR.train_seconds'"),
     ("runs.EchoP.metrics.plan.spread", "EchoP metrics: .*'runs.EchoP.metrics.plan.spread'"),
+    ("runs.SSR.metrics.camera.reliance", "SSR metrics: .*'runs.SSR.metrics.camera.reliance'"),
+    ("runs.EchoP.metrics.camera.reliance_per_command.right", "EchoP metrics: .*camera.reliance_per_command.right'"),
     ("runs.ego-status MLP.metrics.model.uniad.L2.avg", "ego-status MLP metrics: .*'uniad.L2.avg'"),
     ("runs.EchoP.metrics.agents_per_keyframe", "EchoP metrics: .*'runs.EchoP.metrics.agents_per_keyframe'"),
     ("budget.steps", "budget: .*'steps'"),

@@ -13,7 +13,9 @@ from echop.study import METRICS, StudyConfig, mean_std, study, summarise, table
 
 def _metrics(l2: float, curbev: float) -> dict:
     proto = {"L2": {"avg": l2}, "CR": {"avg": 0.0}}
-    return {"model": {"uniad": proto, "vad": {"L2": {"avg": l2 / 2}, "CR": {"avg": 0.0}}}, "L_curbev": curbev, "bev_spread": 0.5}
+    camera = {"own": {"l2_avg_uniad": l2}, "other": {"l2_avg_uniad": 1.2 * l2}, "blank": {"l2_avg_uniad": 2 * l2}, "reliance": 1.2}
+    return {"model": {"uniad": proto, "vad": {"L2": {"avg": l2 / 2}, "CR": {"avg": 0.0}}}, "L_curbev": curbev, "bev_spread": 0.5,
+            "camera": camera}
 
 
 def test_summary_by_hand():
@@ -30,6 +32,8 @@ def test_summary_by_hand():
     text = table(s)
     assert "| L2 avg UniAD (m) | 2.000 ± 0.200 | 1.800 ± 0.520 | -0.500 | +0.200 | -0.300 | -0.200 ± 0.361 | 2/3 seeds |" in text
     assert len(text.splitlines()) == 2 + len(METRICS)
+    assert s["camera reliance (another sample's images / own; higher: the plan uses the cameras more)"]["values"]["EchoP"] == [1.2] * 3
+    assert "| L2 avg UniAD, another sample's images (m) | 2.400 ± 0.240 |" in text
 
 
 def test_bad_settings_are_refused_before_any_work(tmp_path, capsys):

@@ -180,6 +180,53 @@ def test_eval_writes_predictions_metrics_and_consistency(train_infos, infos, tmp
     assert "bad.safetensors" in capsys.readouterr().err
 
 
+def test_donor_permutation_is_fixed_and_takes_each_donor_from_another_scene():
+    from echop.evaluate import donor_permutation
+
+    scenes = ["a"] * 5 + ["b"] * 3 + ["c"] * 4  # no scene holds more than half of the 12 samples
+    perm = donor_permutation(scenes, seed=0)
+    assert sorted(perm.tolist()) == list(range(12))  # a permutation: every sample donates once
+    assert all(scenes[k] != scenes[d] for k, d in enumerate(perm))
+    assert np.array_equal(perm, donor_permutation(scenes, seed=0)) and not np.array_equal(perm, donor_permutation(scenes, seed=1))
+    one = donor_permutation(["a"] * 4, seed=0)  # one scene: other samples of it, none its own donor
+    assert sorted(one.tolist()) == [0, 1, 2, 3] and all(one != np.arange(4))
+
+
+def test_camera_reliance_plans_each_sample_with_another_samples_and_with_blank_images(train_infos, infos, tmp_path):
+    import json
+
+    from echop.checkpoint import load_model
+    from echop.data.dataset import PlanningDataset, collate
+    from echop.evaluate import evaluate
+    from echop.metrics import score
+
+    run = train(_cfg(train_infos, tmp_path / "c", "max_steps=2"), log=lambda *_: None)
+    val, out = str(infos[2]["val"]), tmp_path / "ev"
+    m = evaluate(run["last_checkpoint"], val, str(out), log=lambda *_: None)
+    assert json.loads((out / "metrics.json").read_text())["camera"] == m["camera"]
+    c = m["camera"]
+    with np.load(out / "camera_plans.npz") as f, np.load(out / "predictions.npz") as p:
+        plans, arrays = {k: f[k] for k in f.files}, {k: p[k] for k in p.files}
+    np.testing.assert_array_equal(plans["own"], arrays["pred_traj"])
+    for variant in ("own", "other", "blank"):  # each L2 is the metric of that variant's plans
+        assert c[variant]["l2_avg_uniad"] == pytest.approx(score(dict(arrays, pred_traj=plans[variant]))["uniad"]["L2"]["avg"])
+    assert c["reliance"] == pytest.approx(c["other"]["l2_avg_uniad"] / c["own"]["l2_avg_uniad"])
+    assert not np.allclose(plans["other"], plans["own"], atol=1e-3) and not np.allclose(plans["blank"], plans["own"], atol=1e-3)
+    # Sample k planned with donor d's whole image queue (its own can_bus, command, calibration), and with zeros.
+    donors = plans["donors"]
+    model, cfg = load_model(run["last_checkpoint"])
+    val_infos = infos[1]
+    ds = PlanningDataset(val_infos, cfg.data, train=False, seed=cfg.seed)
+    with torch.no_grad():
+        for k in (0, len(val_infos) // 2, len(val_infos) - 1):
+            batch, donor = collate([ds[k]]), collate([ds[int(donors[k])]])
+            assert int(donors[k]) != k
+            other = model(dict(batch, img=donor["img"]))["traj"][0].cumsum(0).numpy()
+            blank = model(dict(batch, img=torch.zeros_like(batch["img"])))["traj"][0].cumsum(0).numpy()
+            np.testing.assert_allclose(plans["other"][k], other, atol=1e-5)
+            np.testing.assert_allclose(plans["blank"][k], blank, atol=1e-5)
+
+
 class _RunsACommand:
     def __init__(self, marker):
         self.marker = marker
