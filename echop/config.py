@@ -62,8 +62,11 @@ def preset(name: str) -> TrainConfig:
         return TrainConfig()
     if name == "tiny":
         model = tiny()
-        return TrainConfig(model=model, data=DataConfig(image_size=model.image_size, wrap_yaw_delta=True), workers=0,
-                           amp="none", optim=OptimConfig(lr=1e-4, warmup_iters=10, epochs=3, ema_decay=0.99))  # short CPU runs
+        # short CPU runs: no image augmentation, so that every frame's frozen-trunk features and decoded images are
+        # computed once and each step costs about a third (docs/cameras.md)
+        data = DataConfig(image_size=model.image_size, wrap_yaw_delta=True, photometric=False, grid_mask=False, image_cache=2048)
+        return TrainConfig(model=model, data=data, workers=0, amp="none", trunk_cache=2048,
+                           optim=OptimConfig(lr=1e-4, warmup_iters=10, epochs=3, ema_decay=0.99))
     raise ConfigError(f"unknown preset {name!r}; choose from paper, tiny")
 
 
@@ -81,6 +84,12 @@ SHORT_BUDGET = {
                               "~130x L_traj's gradient at initialisation and collapsed the BEV at 32 channels",
     "data.wrap_yaw_delta": "the can_bus yaw delta is wrapped into [-180, 180) deg; as released it jumps by 360 deg "
                            "when the heading crosses 0 (on the demo, before the history fixes: 1.29 m wrapped, 1.32 m not)",
+    "model.backbone.out_stage": "the FPN reads C3 (stride 8: 16 x 8 cells per 128 x 64 image) instead of C5 (4 x 2, where a "
+                                "whole camera's ground falls in one row of cells); with it the trunk costs about half",
+    "data.photometric": "no photometric distortion, so that the current frame's frozen-trunk features and decoded images "
+                        "are reused too (trunk_cache, image_cache), which makes 3x the steps affordable; on the demo with "
+                        "it back at 2880 steps EchoP scored 1.16 m against 1.11 m (one seed, docs/cameras.md)",
+    "data.grid_mask": "no GridMask, for the same reason as data.photometric (measured with it)",
 }
 
 

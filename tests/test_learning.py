@@ -22,7 +22,7 @@ SAMPLES = 8  # of the 12 training samples with a complete future
 @pytest.mark.parametrize("rung", RUNGS)
 def test_each_rung_overfits_a_few_samples(rung, infos, tmp_path):
     _, _, paths = infos
-    epochs = 60 if rung == "ego-status MLP" else 18
+    epochs = 60 if rung == "ego-status MLP" else 24
     cfg = load("tiny", None, [*RUNGS[rung], f"train_infos={paths['train']}", f"run_dir={tmp_path}", f"subset={SAMPLES}",
                               f"optim.epochs={epochs}", "optim.lr=3e-4", "optim.ema_decay=0.9", "data.photometric=false",
                               "data.grid_mask=false", "keep_last=1"])

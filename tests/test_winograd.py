@@ -77,7 +77,7 @@ def test_model_uses_winograd_on_the_cpu_unless_compiled_or_told_not_to():
     from echop.model.echop import build
 
     count = lambda model: sum(isinstance(m, WinogradConv2d) for m in model.modules())
-    assert count(build("tiny").prepare_for_inference()) == 10  # on the CPU by default
+    assert count(build("tiny").prepare_for_inference()) == 4  # on the CPU by default (layer2's three and the FPN's)
     assert count(build("tiny").prepare_for_inference(winograd=False)) == 0
     with pytest.raises(ValueError, match="winograd and compile"):
         build("tiny").prepare_for_inference(compile=True, winograd=True)
