@@ -1,0 +1,134 @@
+"""The camera ladder of docs/cameras.md: what makes the camera planners use their cameras, one change at a time.
+
+    python -m benchmarks.camera_ladder [--rungs 0,1,2] [--out runs/ladder]
+
+Each rung is EchoP (or SSR, where its row says so) trained on the demo's dataset with the demo's seed, evaluated
+on the demo's val split with the camera-reliance diagnostic (``echop eval``) and driven on the 4-route ``demo``
+set (``echop drive``). A rung is its parent rung plus the one change its row names: rungs 0, 1, 2, 3 lead from
+the demo's preset before issue 26 to today's demo, the others are measurements beside them. Every stage is
+reused or resumed when run again (``echop.stages``), so an interrupted ladder continues where it stopped.
+Everything runs on one torch thread, as the measurements in docs/cameras.md did: the thread count changes the
+rounding of training's arithmetic, and with it the numbers (rung 2s's SSR scored 1.108 m trained on two
+threads, 1.125 m on one). Writes ``<out>/ladder.json`` and ``<out>/ladder.md``. The 30-scene rungs generate
+their own dataset (``data/demo30``: the demo's generator settings with 30 scenes, whose first 15 are the
+demo's; evaluated on the demo's val split all the same).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from echop.stages import VERSION, ensure_dataset, ensure_evaluated, ensure_infos, ensure_trained, write_json
+
+OLD_TINY = ["model.backbone.out_stage=4", "trunk_cache=0", "optim.epochs=2", "data.photometric=true", "data.grid_mask=true",
+            "data.image_cache=0"]
+SSR = ["model.cfc=false", "model.loss.futbev=1.0"]
+# name -> (what changes, parent rung or None, overrides added to the parent's, 30-scene dataset)
+RUNGS: dict[str, tuple[str, str | None, list[str], bool]] = {
+    "0": ("the demo's tiny preset before issue 26: C5 features (4 x 2 per camera), a 16 x 16 BEV, 960 steps", None,
+          OLD_TINY, False),
+    "0s": ("the same for SSR", "0", SSR, False),
+    "1": ("C3 features (stride 8: 16 x 8 per camera)", "0", ["model.backbone.out_stage=2"], False),
+    "2": ("3x the steps (2880), affordable with frozen-trunk features and decoded images cached, so no image "
+          "augmentation (the tiny preset)", "1",
+          ["trunk_cache=2048", "data.image_cache=2048", "optim.epochs=6", "data.photometric=false", "data.grid_mask=false"],
+          False),
+    "2s": ("the same for SSR", "2", SSR, False),
+    "3": ("rung 2 at the demo's budget, 1920 steps", "2", ["optim.epochs=4"],
+          False),
+    "3s": ("the same for SSR", "3", SSR, False),
+    "2seed1": ("rung 2 with training seed 1", "2", ["seed=1"], False),
+    "2c5": ("rung 2 with C5 features (rung 1 undone)", "2", ["model.backbone.out_stage=4"], False),
+    "2c5s": ("the same for SSR", "2c5", SSR, False),
+    "2a": ("rung 2 with image augmentation (photometric distortion, GridMask)", "2",
+           ["data.photometric=true", "data.grid_mask=true"], False),
+    "2b": ("rung 2 with a 32 x 32 BEV (0.94 m x 1.9 m cells)", "2", ["model.bev_h=32", "model.bev_w=32"], False),
+    "2b24": ("rung 2 with a 24 x 24 BEV", "2", ["model.bev_h=24", "model.bev_w=24"], False),
+    "2c": ("rung 2 with ego dropout 0.5", "2", ["model.ego_dropout=0.5"], False),
+    "2d": ("rung 2 with the label-free ground-appearance loss (weight 1)", "2", ["model.loss.appearance=1.0"], False),
+    "2e": ("rung 2b with the ground-appearance loss", "2b", ["model.loss.appearance=1.0"], False),
+    "2f": ("rung 2b with the ego status in the head (VAD's ego_lcf_feat option)", "2b", ["model.ego_in_head=true"], False),
+    "2g": ("rung 2f with ego dropout 0.3 (the head's ego input and the can_bus embedding)", "2f", ["model.ego_dropout=0.3"],
+           False),
+    "2h": ("rung 2f on 30 scenes (24 for training), 2880 steps", "2f", ["optim.epochs=3", "trunk_cache=4096"], True),
+    "2i": ("rung 2h with ego dropout 0.3", "2h", ["model.ego_dropout=0.3"], True),
+}
+
+
+def overrides(name: str) -> list[str]:
+    what, parent, own, _ = RUNGS[name]
+    return ([] if parent is None else overrides(parent)) + own
+
+
+def drive_demo(name: str, checkpoint: str, out: Path) -> dict:
+    """``echop drive --routes demo`` of one checkpoint (no references); its aggregate and per-route results."""
+    from echop.closed_loop.drive import DriveConfig, drive
+
+    res = drive(DriveConfig(routes="demo", out=str(out), checkpoints={name: checkpoint}, references=(), restart_stale=True),
+                log=lambda m: None)
+    return res["planners"][name]
+
+
+def row(name: str, r: dict) -> str:
+    m, d = r["metrics"], r["drive"]
+    c = m["camera"]
+    routes = d["per_route"]
+    outside = " / ".join(f"{100 * (v['outside_share'] or 0.0):.0f}" for v in routes.values())
+    return (f"| {name} | {r['change']} | {m['model']['uniad']['L2']['avg']:.3f} | {c['other']['l2_avg_uniad']:.3f} | "
+            f"{c['reliance']:.2f} | {c['blank']['l2_avg_uniad']:.2f} | {m['plan']['spread']:.2f} | {d['driving_score']:.1f} | "
+            f"{outside} | {r['train_seconds'] / 60:.1f} |")
+
+
+def table(results: dict) -> str:
+    routes = " / ".join(next(iter(results.values()))["drive"]["per_route"]) if results else ""
+    lines = ["| rung | change | L2 avg UniAD (m) | with another sample's images (m) | camera reliance | with blank images (m) "
+             f"| plan spread | demo drive DS | outside the lanes (%): {routes} | training (min) |", "|---|" * 1 + "---|" * 9]
+    order = list(RUNGS)
+    lines += [row(k, results[k]) for k in sorted(results, key=order.index)]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    from echop.config import load
+    from echop.demo import DemoConfig
+
+    torch.set_num_threads(1)
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--rungs", default="0,1,2", help=f"comma-separated rungs, of {', '.join(RUNGS)}")
+    ap.add_argument("--out", default="runs/ladder")
+    args = ap.parse_args()
+    names = args.rungs.split(",")
+    unknown = [n for n in names if n not in RUNGS]
+    if unknown:
+        raise SystemExit(f"unknown rung(s) {', '.join(unknown)}; choose from {', '.join(RUNGS)}")
+    demo = DemoConfig()
+    paths = ensure_infos(ensure_dataset(demo.synth()), VERSION)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    record = out / "ladder.json"
+    results = json.loads(record.read_text()) if record.is_file() else {}
+    for name in names:
+        train = paths["train"]
+        if RUNGS[name][3]:
+            train = ensure_infos(ensure_dataset(replace(demo, data="data/demo30", scenes=30).synth()), VERSION)["train"]
+        run = out / f"rung{name}"
+        cfg = load("tiny", None, [f"train_infos={train}", f"val_infos={paths['val']}", f"run_dir={run}", f"seed={demo.seed}",
+                                  f"save_every={demo.save_every}", "keep_last=1", *overrides(name)])
+        trained = ensure_trained(f"rung {name}", cfg)
+        metrics = ensure_evaluated(f"rung {name}", Path(trained["checkpoint"]), paths["val"], run / "eval")
+        results[name] = {"change": RUNGS[name][0], "overrides": overrides(name), "train_seconds": trained["train_seconds"],
+                         "steps": trained["steps"], "metrics": metrics,
+                         "drive": drive_demo("SSR" if "model.cfc=false" in overrides(name) else "EchoP", trained["checkpoint"],
+                                             run / "drive")}
+        write_json(record, results)
+        (out / "ladder.md").write_text(table(results) + "\n")
+    print(table(results))
+
+
+if __name__ == "__main__":
+    main()
