@@ -14,8 +14,8 @@ fitted on the training keyframes and scored on the val keyframes. Three referenc
   (``evaluate.donor_permutation``), its own ego status kept: a BEV that carries the road scores like the
   position prior or worse here;
 * **raw RGB**: the same classifier on the colour the cameras see at each cell's ground point (the
-  ground-appearance loss's target, ``model/ground_appearance.py``), without any model: how much of the road
-  the images hold at the cells.
+  ground-appearance loss's target, ``model/ground_appearance.py``), without any model, alone and with the
+  cell's position: how much of the road the images hold at the cells.
 
 Scores: balanced accuracy (the mean of the road and off-road recalls) and the road IoU. No map label reaches
 training: the map is read here only, as the measurement.
@@ -128,13 +128,16 @@ def main() -> None:
     cells_t = torch.as_tensor(cells, dtype=torch.float32)
     rgb_tr, rgb_va = ground_rgb(train, cfg, cells_t), ground_rgb(val, cfg, cells_t)
     rgb_probe = fit(rgb_tr)
+    with_xy = [np.concatenate([f, np.broadcast_to(cells, f.shape[:2] + (2,))], -1) for f in (rgb_tr, rgb_va)]
+    rgb_xy_probe = fit(with_xy[0])
 
     prior = y_tr.mean(0) > 0.5  # [HW]
     rows = {"BEV features (own images)": scores(predict(f_va, probe), y_va),
             "BEV features (another keyframe's images)": scores(predict(f_other, probe), y_va),
             "position prior (no camera)": scores(np.broadcast_to(prior, y_va.shape), y_va),
             "BEV features, on the training keyframes": scores(predict(f_tr, probe), y_tr),
-            "raw RGB at each cell's ground point (no model)": scores(predict(rgb_va, rgb_probe), y_va)}
+            "raw RGB at each cell's ground point (no model)": scores(predict(rgb_va, rgb_probe), y_va),
+            "raw RGB at each cell's ground point and the cell's position": scores(predict(with_xy[1], rgb_xy_probe), y_va)}
     print(f"Drivable-area probe of {args.checkpoint}: {y_tr.shape[1]} cells, {len(train)} training / {len(val)} val "
           f"keyframes; road share {y_va.mean():.2f} of the val cells\n")
     print("| probe input | balanced accuracy | road IoU |\n|---|---|---|")

@@ -148,3 +148,17 @@ def test_the_appearance_loss_enters_the_total_with_its_weight():
     torch.testing.assert_close(losses["total"], w.traj * losses["traj"] + w.futbev * losses["futbev"]
                                + w.curbev * losses["curbev"] + 2.0 * losses["appearance"])
     assert "appearance" in EchoP.TRAINING_ONLY and EchoP(tiny()).appearance is None
+
+
+def test_the_ladder_leads_from_the_old_preset_to_the_demo():
+    """docs/cameras.md's rung 3 (and 3s) are the demo's EchoP (and SSR), rung 0 the tiny preset before issue 26."""
+    from benchmarks.camera_ladder import RUNGS, overrides
+    from echop.config import load
+    from echop.demo import MODELS, DemoConfig
+
+    epochs = f"optim.epochs={DemoConfig().epochs}"
+    for rung, model in (("3", "EchoP"), ("3s", "SSR")):
+        assert load("tiny", None, overrides(rung)) == load("tiny", None, [*MODELS[model], epochs])
+    old = load("tiny", None, overrides("0"))
+    assert (old.model.backbone.out_stage, old.trunk_cache, old.data.photometric, old.optim.epochs) == (4, 0, True, 2)
+    assert all(parent is None or parent in RUNGS for _, parent, _, _ in RUNGS.values())
