@@ -17,12 +17,15 @@ def test_winograd_equals_the_convolution_in_float64(C, H, W):
     exact = F.conv2d(x.double(), conv.weight.double(), conv.bias.double(), padding=1)
     with torch.no_grad():
         out = WinogradConv2d(conv)(x)
-        direct = conv(x)
     assert out.shape == exact.shape
     scale = exact.abs().max().item()
     err = (out.double() - exact).abs().max().item()
     assert err <= 2e-5 * scale, (err, scale)
-    assert err <= 20 * max((direct.double() - exact).abs().max().item(), 1e-7)  # float32 rounding, amplified
+    # float32 rounding of the products (their magnitudes summed), amplified by the tile transforms: measured 4-14 eps.
+    # Not against the direct float32 convolution's own error, which depends on the CPU's kernels: 0.3-0.9 eps on an
+    # AVX-512 Zen 4, where a bound of 20x that failed.
+    magnitude = F.conv2d(x.double().abs(), conv.weight.double().abs(), conv.bias.double().abs(), padding=1).max().item()
+    assert err <= 64 * torch.finfo(torch.float32).eps * magnitude, (err, magnitude)
 
 
 def test_winograd_takes_any_layout_and_no_bias():
