@@ -7,7 +7,7 @@ again. :func:`keep_freed_memory` keeps freed blocks in the heap for reuse instea
 jemalloc/tcmalloc preload that PyTorch's CPU performance guide recommends, with glibc's own allocator; the
 process then keeps its peak memory until it exits. ``benchmarks.bench_model`` measures it against glibc's
 defaults in separate processes (page faults, system time and seconds per paper-preset forward and training
-step); the README's Speed section has the numbers.
+step); docs/performance.md has the numbers.
 """
 
 from __future__ import annotations
