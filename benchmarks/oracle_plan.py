@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
+import torch
 
 from benchmarks.probe_bev import drivable_targets
 from echop.config import load
@@ -24,6 +25,8 @@ from echop.data.dataset import PlanningDataset
 from echop.data.infos import PC_RANGE, load_infos
 from echop.evaluate import donor_permutation
 from echop.checkpoint import build_model
+from echop.metrics import aggregate
+from echop.model.ego_mlp import EgoStatusMLP
 
 
 def samples(path: str) -> dict[str, np.ndarray]:
@@ -41,7 +44,9 @@ def samples(path: str) -> dict[str, np.ndarray]:
     for n, k in enumerate(keep):
         info = infos[k]
         can = ds.queue_can_bus(ds.queue_indices(k, None))[-1]
-        ego.append(np.concatenate([can[7:16], np.ravel(info["gt_ego_his_trajs"]), info["gt_ego_lcf_feat"], info["gt_ego_fut_cmd"]]))
+        current = {"can_bus": can[None], "ego_his_trajs": info["gt_ego_his_trajs"], "ego_lcf_feat": info["gt_ego_lcf_feat"],
+                   "ego_fut_cmd": info["gt_ego_fut_cmd"]}  # a batch of one, can_bus as a queue of one frame
+        ego.append(EgoStatusMLP.inputs({key: torch.as_tensor(np.asarray(v, np.float32))[None] for key, v in current.items()})[0].numpy())
         for b in np.asarray(info["gt_boxes"]).reshape(-1, 7):  # cells whose centre a box's centre is within a cell of
             agents[n] = np.maximum(agents[n], (np.abs(cells - b[:2]) < half * 2).all(-1))
     return {"ego": np.array(ego), "road": road, "agents": agents,
@@ -50,8 +55,9 @@ def samples(path: str) -> dict[str, np.ndarray]:
 
 
 def uniad_l2(pred: np.ndarray, gt: np.ndarray) -> float:
-    d = np.linalg.norm((pred - gt).reshape(-1, 6, 2), axis=-1)
-    return float(np.mean([d[:, 1].mean(), d[:, 3].mean(), d[:, 5].mean()]))
+    """L2 avg (UniAD protocol) of positions [N, 12]."""
+    l2 = np.linalg.norm((pred - gt).reshape(-1, 6, 2), axis=-1)
+    return aggregate(l2, np.zeros(l2.shape, bool), np.ones(len(l2), bool))["uniad"]["L2"]["avg"]
 
 
 def main() -> None:

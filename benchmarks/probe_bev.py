@@ -27,22 +27,11 @@ import argparse
 
 import numpy as np
 import torch
-from pyquaternion import Quaternion
 
 from echop.checkpoint import load_model
 from echop.data.dataset import PlanningDataset, collate
-from echop.data.infos import load_infos
+from echop.data.infos import info_lidar_to_global, load_infos
 from echop.evaluate import donor_permutation
-
-
-def lidar_to_global(info: dict) -> np.ndarray:
-    """[4, 4] LiDAR -> global of one info."""
-    def T(rotation, translation):
-        m = np.eye(4)
-        m[:3, :3], m[:3, 3] = Quaternion(rotation).rotation_matrix, translation
-        return m
-
-    return T(info["ego2global_rotation"], info["ego2global_translation"]) @ T(info["lidar2ego_rotation"], info["lidar2ego_translation"])
 
 
 def drivable_targets(infos: list[dict], dataroot: str, cells_xy: np.ndarray) -> np.ndarray:
@@ -57,7 +46,7 @@ def drivable_targets(infos: list[dict], dataroot: str, cells_xy: np.ndarray) -> 
         if loc not in areas:
             m = NuScenesMap(dataroot, loc)
             areas[loc] = shapely.union_all([m.extract_polygon(t) for rec in m.drivable_area for t in rec["polygon_tokens"]])
-        M = lidar_to_global(info)
+        M = info_lidar_to_global(info)
         g = cells_xy @ M[:2, :2].T + M[:2, 3]
         out[n] = shapely.contains_xy(areas[loc], g[:, 0], g[:, 1])
     return out

@@ -45,7 +45,8 @@ class InfoError(InputError):
 
 
 # --------------------------------------------------------------------------------------------- frames
-def _T(rotation, translation) -> np.ndarray:
+def pose_matrix(rotation, translation) -> np.ndarray:
+    """[4, 4] from a quaternion (w, x, y, z) and a translation."""
     T = np.eye(4)
     T[:3, :3] = Quaternion(rotation).rotation_matrix
     T[:3, 3] = translation
@@ -54,8 +55,8 @@ def _T(rotation, translation) -> np.ndarray:
 
 def sensor_to_lidar(cam_cs: dict, cam_pose: dict, lidar_cs: dict, lidar_pose: dict) -> np.ndarray:
     """[4, 4] camera -> current lidar, through the two ego poses (camera time, lidar time)."""
-    cam_to_global = _T(cam_pose["rotation"], cam_pose["translation"]) @ _T(cam_cs["rotation"], cam_cs["translation"])
-    lidar_to_global = _T(lidar_pose["rotation"], lidar_pose["translation"]) @ _T(lidar_cs["rotation"], lidar_cs["translation"])
+    cam_to_global = pose_matrix(cam_pose["rotation"], cam_pose["translation"]) @ pose_matrix(cam_cs["rotation"], cam_cs["translation"])
+    lidar_to_global = pose_matrix(lidar_pose["rotation"], lidar_pose["translation"]) @ pose_matrix(lidar_cs["rotation"], lidar_cs["translation"])
     return np.linalg.inv(lidar_to_global) @ cam_to_global
 
 
@@ -66,7 +67,13 @@ def _lidar_pose(nusc, sample: dict) -> tuple[dict, dict]:
 
 def lidar_to_global(nusc, sample: dict) -> np.ndarray:
     cs, pose = _lidar_pose(nusc, sample)
-    return _T(pose["rotation"], pose["translation"]) @ _T(cs["rotation"], cs["translation"])
+    return pose_matrix(pose["rotation"], pose["translation"]) @ pose_matrix(cs["rotation"], cs["translation"])
+
+
+def info_lidar_to_global(info: dict) -> np.ndarray:
+    """[4, 4] LiDAR -> global of a planning info (its lidar2ego and ego2global fields)."""
+    return (pose_matrix(info["ego2global_rotation"], info["ego2global_translation"])
+            @ pose_matrix(info["lidar2ego_rotation"], info["lidar2ego_translation"]))
 
 
 def _walk(nusc, sample: dict, key: str, n: int) -> list[dict | None]:

@@ -31,10 +31,14 @@ class EgoStatusMLP(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(self.IN_DIM, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, cfg.hidden), nn.ReLU(),
                                  nn.Linear(cfg.hidden, cfg.num_commands * cfg.steps * 2))
 
+    @staticmethod
+    def inputs(batch: dict) -> torch.Tensor:
+        """The ego status and the command of the current frame -> [B, 25]."""
+        return torch.cat([batch["can_bus"][:, -1, 7:16], batch["ego_his_trajs"].flatten(1), batch["ego_lcf_feat"],
+                          batch["ego_fut_cmd"]], -1)
+
     def forward(self, batch: dict) -> dict:
-        x = torch.cat([batch["can_bus"][:, -1, 7:16], batch["ego_his_trajs"].flatten(1), batch["ego_lcf_feat"],
-                       batch["ego_fut_cmd"]], -1)  # [B, 25]
-        trajs = self.mlp(x).view(-1, self.cfg.num_commands, self.cfg.steps, 2)
+        trajs = self.mlp(self.inputs(batch)).view(-1, self.cfg.num_commands, self.cfg.steps, 2)
         cmd = batch["ego_fut_cmd"].argmax(-1)
         out = {"trajs": trajs, "traj": select_command(trajs, cmd)}
         if self.training:
