@@ -1,9 +1,19 @@
-"""The README and docs/ link only to files and headings that exist."""
+"""The README and docs/ link only to files and headings that exist, and quote only echop commands, flags and
+config keys that exist."""
 
 from __future__ import annotations
 
+import argparse
+import contextlib
+import dataclasses
+import io
 import re
+import shlex
 from pathlib import Path
+
+from echop import config
+from echop.ablate import ABLATIONS
+from echop.cli import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -40,3 +50,116 @@ def test_a_broken_link_is_found(tmp_path):
     (tmp_path / "other.md").write_text("# A heading\n")
     page.write_text("[ok](other.md#a-heading) [gone](missing.md) [bad](other.md#nowhere)\n")
     assert broken(page) == ["page.md: missing.md (no such file)", "page.md: other.md#nowhere (no such heading)"]
+
+
+# --- commands and config keys quoted in the pages ------------------------------------------------------------
+
+FENCE = re.compile(r"```[^\n]*\n(.*?)```", re.S)
+INLINE = re.compile(r"`([^`\n]+)`")
+CONFIG_KEY = re.compile(r"(?:model|data|optim)\.[a-z_.]*[a-z_](?:=\S+)?")
+SHELL_END = {"|", "||", "&&", ";", ">", ">>", "2>&1", "&"}
+
+
+def echop_argv(tokens: list[str]) -> list[str] | None:
+    """The arguments after ``echop`` (``.venv/bin/echop``, ``python -m echop.cli``, ``torchrun ... -m echop.cli``),
+    up to the end of the shell command; None when ``tokens`` do not run echop."""
+    for i, tok in enumerate(tokens):
+        if tok == "echop" or tok.endswith("/echop") or (tok == "echop.cli" and i and tokens[i - 1] == "-m"):
+            rest = tokens[i + 1:]
+            end = next((j for j, t in enumerate(rest) if t in SHELL_END), len(rest))
+            return rest[:end]
+    return None
+
+
+def quoted_commands(page: Path) -> tuple[list[list[str]], list[list[str]]]:
+    """(commands in code blocks, commands in inline code) of ``page``, as argument lists after ``echop``."""
+    text = page.read_text()
+    blocks = []
+    for block in FENCE.findall(text):
+        for line in block.replace("\\\n", " ").splitlines():
+            try:
+                argv = echop_argv(shlex.split(line, comments=True))
+            except ValueError:  # not shell (an unbalanced quote in Python or prose)
+                continue
+            if argv:
+                blocks.append(argv)
+    inline = [argv for span in INLINE.findall(FENCE.sub("", text))
+              if span.startswith(("echop ", ".venv/bin/echop ")) and (argv := echop_argv(span.split()))]
+    return blocks, inline
+
+
+def subparsers() -> dict[str, argparse.ArgumentParser]:
+    (action,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    return action.choices
+
+
+def config_problem(item: str) -> str | None:
+    """Why the dotted config override or key ``item`` (``model.cfc=false``, ``data.image_cache``) is wrong, or None."""
+    key, has_value, value = item.partition("=")
+    try:
+        if has_value and not value.startswith(("$", ".", "<")) and value not in ("N", "K"):
+            config.apply(config.TrainConfig(), config.parse_overrides([item]))
+        else:
+            config.get(config.TrainConfig(), key)
+    except (AttributeError, config.ConfigError) as e:
+        return f"{item} ({e})" if str(e) else item
+    return None
+
+
+def command_problems(page: Path) -> list[str]:
+    """Every quoted ``echop`` command whose subcommand or flags do not exist, every code-block command that does
+    not parse, and every quoted config key that is not a field of the config."""
+    subs, out = subparsers(), []
+    blocks, inline = quoted_commands(page)
+    for argv in blocks + inline:
+        cmd = " ".join(argv)
+        if not argv or argv[0] not in subs:
+            out.append(f"{page.name}: echop {cmd} (no such subcommand)")
+            continue
+        known = subs[argv[0]]._option_string_actions
+        flags = [t.strip("[]").split("=")[0] for t in argv[1:] if t.strip("[]").startswith("--")]
+        out += [f"{page.name}: echop {cmd} ({f} is not a flag of echop {argv[0]})" for f in flags if f not in known]
+        overrides = [t for t in argv[1:] if CONFIG_KEY.fullmatch(t)
+                     or (argv[0] in ("train", "ablate") and re.fullmatch(r"[a-z_][\w.]*=\S*", t))]
+        out += [f"{page.name}: echop {cmd}: {p}" for t in overrides if (p := config_problem(t))]
+        if argv[0] == "ablate" and "--only" in argv[:-1]:
+            only = argv[argv.index("--only") + 1].split(";")
+            out += [f"{page.name}: echop {cmd}: no ablation named {n!r}" for n in only if n not in ABLATIONS]
+    for argv in blocks:
+        if argv[0] in subs:
+            err = io.StringIO()
+            try:
+                with contextlib.redirect_stderr(err):
+                    build_parser().parse_args(argv)
+            except SystemExit:
+                out.append(f"{page.name}: echop {' '.join(argv)} does not parse ({err.getvalue().strip().splitlines()[-1]})")
+    for span in INLINE.findall(FENCE.sub("", page.read_text())):
+        if not span.startswith(("echop ", ".venv/bin/echop ")):
+            out += [f"{page.name}: `{span}`: {p}" for t in span.split() if CONFIG_KEY.fullmatch(t)
+                    and (p := config_problem(t))]
+    return sorted(set(out), key=out.index)
+
+
+def test_every_quoted_echop_command_and_config_key_exists():
+    commands = [c for page in PAGES for part in quoted_commands(page) for c in part]
+    assert len(commands) > 30 and {c[0] for c in commands} >= {"synth", "prepare", "train", "eval", "drive", "export"}
+    assert [p for page in PAGES for p in command_problems(page)] == []
+
+
+def test_a_stale_command_is_found(tmp_path):
+    page = tmp_path / "page.md"
+    page.write_text("Run `echop trian` or `echop eval --no-such-flag X`, with `model.no_such_key=1`.\n\n```bash\n"
+                    ".venv/bin/echop train --preset tiny model.cfc=maybe \\\n  run_dri=runs/x\n"
+                    "echop drive --routes\necho x | .venv/bin/echop ablate --only 'N_s=8;N_s=4' # and a comment\n```\n")
+    assert command_problems(page) == [
+        "page.md: echop train --preset tiny model.cfc=maybe run_dri=runs/x: model.cfc=maybe "
+        "(config key 'model.cfc' expects a bool, got 'maybe')",
+        "page.md: echop train --preset tiny model.cfc=maybe run_dri=runs/x: run_dri=runs/x (unknown config key "
+        f"'run_dri'; valid keys here: {', '.join(sorted(f.name for f in dataclasses.fields(config.TrainConfig)))})",
+        "page.md: echop ablate --only N_s=8;N_s=4: no ablation named 'N_s=4'",
+        "page.md: echop trian (no such subcommand)",
+        "page.md: echop eval --no-such-flag X (--no-such-flag is not a flag of echop eval)",
+        "page.md: echop drive --routes does not parse (echop drive: error: argument --routes: expected one argument)",
+        "page.md: `model.no_such_key=1`: model.no_such_key=1 (unknown config key 'model.no_such_key'; valid keys here: "
+        + ", ".join(sorted(f.name for f in dataclasses.fields(config.ModelConfig))) + ")",
+    ]
