@@ -8,8 +8,8 @@ import pytest
 from echop.closed_loop.metrics import (CollisionLog, RouteCompletion, aggregate, comfort, efficiency_checkpoints,
                                        route_scores, succeeded)
 from echop.closed_loop.pid import PIDConfig, PIDController
-from echop.closed_loop.route import (GeoReference, RoadOption, RoutePlanner, downsample, junction_options,
-                                     lateral_to_index, roadoption_to_index)
+from echop.closed_loop.route import GeoReference, RoutePlanner, downsample, junction_options, lateral_to_index
+from echop.labels import RoadOption, roadoption_to_index
 
 
 def straight(speed: float) -> np.ndarray:

@@ -24,13 +24,14 @@ import numpy as np
 import torch
 
 from ..data.dataset import PlanningDataset, collate
-from ..data.infos import CAMERAS, can_bus_from_messages, lcf_vector
+from ..data.infos import CAMERAS, ego_status, yaw_rotation
+from ..labels import roadoption_to_index
 from ..synth.expert import Expert
-from ..synth.frames import LIDAR_CHANNEL, yaw_quaternion
+from ..synth.frames import LIDAR_CHANNEL
 from ..synth.simulate import SIM_HZ
-from ..synth.writer import pose_message, steer_feedback
+from ..synth.writer import steer_feedback
 from .pid import PIDConfig, PIDController
-from .route import lateral_to_index, roadoption_to_index
+from .route import lateral_to_index
 from .sim import Episode
 
 THROTTLE_ACCEL = 4.0  # [m/s^2] at throttle 1
@@ -159,7 +160,7 @@ def planning_info(token: str, scene: str, frame_idx: int, xy: np.ndarray, yaw: f
     steering-wheel angle), the encoded camera images and per camera (sensor -> LiDAR [4, 4], intrinsics [3, 3]
     for the images as encoded), the past offsets [2, 2] and the command index. Used by ``echop drive`` and
     by the Bench2Drive agent."""
-    rot = [float(v) for v in yaw_quaternion(yaw).elements]
+    rot = yaw_rotation(yaw)
     can, lcf = ego_status(xy, yaw, prev_xy, prev_yaw, accel, speed, yaw_rate, steer, location, frame_idx)
     one_hot = np.zeros(3, np.float32)
     one_hot[command] = 1.0
@@ -170,18 +171,6 @@ def planning_info(token: str, scene: str, frame_idx: int, xy: np.ndarray, yaw: f
             "gt_ego_fut_trajs": np.zeros((6, 2), np.float32), "gt_ego_fut_masks": np.zeros(6, np.float32),
             "gt_ego_fut_cmd": one_hot, "gt_ego_his_trajs": np.asarray(his, np.float32),
             "gt_ego_lcf_feat": lcf, "fut_valid_flag": False}
-
-
-def ego_status(xy: np.ndarray, yaw: float, prev_xy: np.ndarray | None, prev_yaw: float | None, accel: float, speed: float,
-               yaw_rate: float, steer: float | None, location: str, utime: int) -> tuple[np.ndarray, np.ndarray]:
-    """can_bus [18] and ego_lcf_feat [9] of one frame, built as the dataset builds them from CAN messages: the
-    rear-axle global pose now and 0.5 s earlier (None: none), longitudinal acceleration, speed, global yaw rate
-    and steering-wheel angle. Shared by ``echop drive``, the Bench2Drive agent and the Bench2Drive reader."""
-    can = can_bus_from_messages(*(2 * [pose_message(xy, yaw, accel, speed, yaw_rate, utime)]))
-    pose = {"translation": [float(xy[0]), float(xy[1]), 0.0], "rotation": [float(v) for v in yaw_quaternion(yaw).elements]}
-    prev = None if prev_xy is None else {"translation": [float(prev_xy[0]), float(prev_xy[1]), 0.0],
-                                         "rotation": [float(v) for v in yaw_quaternion(prev_yaw).elements]}
-    return can, lcf_vector(pose, prev, can, speed, steer, location)
 
 
 class FrameQueue:

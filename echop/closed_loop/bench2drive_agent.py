@@ -34,9 +34,10 @@ import cv2
 import numpy as np
 
 from ..data.infos import CAMERAS
+from ..labels import roadoption_to_index
 from .agents import FrameQueue, plan_from_infos, planning_info
 from .pid import PIDConfig, PIDController
-from .route import GeoReference, RoutePlanner, lateral_to_index, roadoption_to_index
+from .route import GeoReference, RoutePlanner, lateral_to_index
 
 try:  # the leaderboard's base class when running under Bench2Drive
     from leaderboard.autoagents.autonomous_agent import AutonomousAgent, Track

@@ -1,6 +1,5 @@
 """Routes and navigation commands, as Bench2Drive's agents see them (spec closed_loop.md sections 1.4, 2.7).
 
-* ``RoadOption``: CARLA's high-level commands on a route.
 * ``downsample``: the leaderboard's sparse global plan (first and last point, every option change, else a
   point every 50 m).
 * ``RoutePlanner``: the Zoo agents' ``RoutePlanner(4, 50)``: pops the points within 4 m, returns the next
@@ -21,36 +20,13 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from enum import IntEnum
 
 import numpy as np
 
-from ..labels import vad_command
+from ..labels import RoadOption, vad_command
 
 EARTH_RADIUS_EQUA = 6378137.0
 COMMAND_MAPPINGS = ("roadoption", "target", "horizon")
-
-
-class RoadOption(IntEnum):
-    VOID = -1
-    LEFT = 1
-    RIGHT = 2
-    STRAIGHT = 3
-    LANEFOLLOW = 4
-    CHANGELANELEFT = 5
-    CHANGELANERIGHT = 6
-
-
-def roadoption_to_index(option: int) -> int:
-    """Mapping (a): a CARLA RoadOption value -> the command index (0 right, 1 left, 2 straight)."""
-    option = int(option)
-    if option in (RoadOption.LEFT, RoadOption.CHANGELANELEFT):
-        return 1
-    if option in (RoadOption.RIGHT, RoadOption.CHANGELANERIGHT):
-        return 0
-    if option in (RoadOption.VOID, RoadOption.STRAIGHT, RoadOption.LANEFOLLOW):
-        return 2
-    raise ValueError(f"unknown RoadOption value {option}; CARLA's are -1 and 1..6")
 
 
 def lateral_to_index(point_lidar: np.ndarray) -> int:

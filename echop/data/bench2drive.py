@@ -12,7 +12,7 @@ Keyframes are every 5th frame (2 Hz, as the Zoo's ``sample_interval``). Per keyf
   Zoo's ``lidar`` mode); the command from ``command_near`` by the agent's mapping (a) (``roadoption``), or
   VAD's final-waypoint rule (``vad``);
 * can_bus / ego_lcf_feat: built from ``speed``, ``acceleration``, ``angular_velocity`` (deg/s) and ``steer``
-  by the same functions the agent uses live (``closed_loop.agents.planning_info``'s inputs);
+  by the builder the agent and ``echop drive`` use live (``infos.ego_status``);
 * agents: ``vehicle`` and ``walker`` boxes (``extent`` is half the size) in the LiDAR frame, with their
   futures matched by actor ``id``; valid where ``num_points`` > 0.
 
@@ -31,8 +31,8 @@ import numpy as np
 from pyquaternion import Quaternion
 
 from .. import __version__
-from ..labels import FUTURE_STEPS, vad_command
-from .infos import CAMERAS, INFO_FORMAT, InfoError
+from ..labels import FUTURE_STEPS, roadoption_to_index, vad_command
+from .infos import CAMERAS, INFO_FORMAT, InfoError, ego_status, yaw_rotation
 
 CAMERA_FOLDERS = {"CAM_FRONT": "rgb_front", "CAM_FRONT_LEFT": "rgb_front_left", "CAM_FRONT_RIGHT": "rgb_front_right",
                   "CAM_BACK": "rgb_back", "CAM_BACK_LEFT": "rgb_back_left", "CAM_BACK_RIGHT": "rgb_back_right"}
@@ -139,8 +139,6 @@ def _agents(cur: Frame, futures: list[Frame | None]) -> dict[str, np.ndarray]:
 
 def _can_and_lcf(cur: Frame, prev: Frame | None, timestamp: int) -> tuple[np.ndarray, np.ndarray]:
     """can_bus and ego_lcf_feat from the anno's motion, by the builder the agent uses live."""
-    from ..closed_loop.agents import ego_status
-
     a = cur.anno
     acc = np.asarray(a.get("acceleration", [0.0, 0.0, 0.0]), np.float64)[:3]
     fwd_world = np.linalg.inv(cur.world2lidar) @ cur.lidar2ego @ np.array([1.0, 0.0, 0.0, 0.0])  # ego x in world
@@ -153,8 +151,6 @@ def _can_and_lcf(cur: Frame, prev: Frame | None, timestamp: int) -> tuple[np.nda
 
 
 def clip_infos(clip: Path, command_rule: str = "roadoption") -> list[dict]:
-    from ..closed_loop.route import roadoption_to_index
-
     files = sorted((clip / "anno").glob("*.json.gz"))[::KEY_INTERVAL]
     keys = [Frame(clip, int(p.name.split(".")[0]), p) for p in files]
     infos = []
@@ -194,7 +190,7 @@ def clip_infos(clip: Path, command_rule: str = "roadoption") -> list[dict]:
                 "fut_valid_flag": all(f is not None for f in fut), "cams": cams,
                 "lidar2ego_translation": cur.lidar2ego_rh[:3, 3].tolist(), "lidar2ego_rotation": list(l2e_q.elements),
                 "ego2global_translation": [*map(float, cur.ego2global[:2, 3]), 0.0],
-                "ego2global_rotation": [float(v) for v in Quaternion(axis=(0, 0, 1), angle=cur.yaw).elements],
+                "ego2global_rotation": yaw_rotation(cur.yaw),
                 "gt_ego_fut_trajs": np.diff(pos, axis=0).astype(np.float32), "gt_ego_fut_masks": mask,
                 "gt_ego_fut_cmd": cmd, "gt_ego_his_trajs": np.diff(np.array(his), axis=0).astype(np.float32),
                 "gt_ego_lcf_feat": lcf, "command_near": int(cur.anno.get("command_near", 4))}

@@ -142,6 +142,19 @@ def can_bus_vector(can, scene_name: str, timestamp: int) -> np.ndarray:
     return can_bus_from_messages(chosen, nxt)
 
 
+def yaw_rotation(yaw: float) -> list[float]:
+    """The rotation quaternion [w, x, y, z] of a heading ``yaw`` about z, as the tables and CAN messages hold it."""
+    return [float(v) for v in Quaternion(axis=(0.0, 0.0, 1.0), angle=float(yaw)).elements]
+
+
+def pose_message(xy: np.ndarray, yaw: float, accel: float, speed: float, yaw_rate: float, utime: int) -> dict:
+    """One CAN-bus ``pose`` message: rear-axle global position, yaw, longitudinal and centripetal acceleration,
+    yaw rate (global, counter-clockwise) and forward speed (ego frame)."""
+    return {"accel": [float(accel), float(speed * yaw_rate), 9.81], "orientation": yaw_rotation(yaw),
+            "pos": [float(xy[0]), float(xy[1]), 0.0], "rotation_rate": [0.0, 0.0, float(yaw_rate)], "utime": int(utime),
+            "vel": [float(speed), 0.0, 0.0]}
+
+
 def can_bus_from_messages(chosen: dict, nxt: dict) -> np.ndarray:
     """The 18 can_bus values from the chosen ``pose`` message and the one after it (the same one in closed loop)."""
     vec = np.zeros(18, np.float32)
@@ -190,6 +203,19 @@ def lcf_vector(pose: dict, prev_pose: dict | None, can_vec: np.ndarray, v0: floa
     vx, vy = v * np.cos(yaw + np.pi / 2), v * np.sin(yaw + np.pi / 2)  # quirk: global yaw (spec 3.4)
     kappa = 0.0 if steer is None else 2 * (-steer if location in SINGAPORE else steer) / 2.588
     return np.array([vx, vy, can_vec[7], can_vec[8], w, EGO_LENGTH, EGO_WIDTH, v0, kappa], np.float32)
+
+
+def ego_status(xy: np.ndarray, yaw: float, prev_xy: np.ndarray | None, prev_yaw: float | None, accel: float, speed: float,
+               yaw_rate: float, steer: float | None, location: str, utime: int) -> tuple[np.ndarray, np.ndarray]:
+    """can_bus [18] and ego_lcf_feat [9] of one frame, built as the dataset builds them from CAN messages: the
+    rear-axle global pose now and 0.5 s earlier (None: none), longitudinal acceleration, speed, global yaw rate
+    and steering-wheel angle. Shared by ``echop drive``, the Bench2Drive agent and the Bench2Drive reader,
+    so that every builder writes what ``echop prepare`` reads from the CAN bus of a nuScenes scene."""
+    can = can_bus_from_messages(*(2 * [pose_message(xy, yaw, accel, speed, yaw_rate, utime)]))
+    pose = {"translation": [float(xy[0]), float(xy[1]), 0.0], "rotation": yaw_rotation(yaw)}
+    prev = None if prev_xy is None else {"translation": [float(prev_xy[0]), float(prev_xy[1]), 0.0],
+                                         "rotation": yaw_rotation(prev_yaw)}
+    return can, lcf_vector(pose, prev, can, speed, steer, location)
 
 
 # --------------------------------------------------------------------------------------------- agents

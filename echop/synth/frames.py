@@ -99,10 +99,6 @@ class Calibration:
         return T
 
 
-def yaw_quaternion(yaw: float) -> Quaternion:
-    return Quaternion(axis=(0.0, 0.0, 1.0), angle=float(yaw))
-
-
 def pose_matrix(xy: np.ndarray, yaw: float, z: float = 0.0) -> np.ndarray:
     """[4, 4] transform of a flat pose (e.g. ego -> global)."""
     c, s = np.cos(yaw), np.sin(yaw)

@@ -16,9 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..data.infos import pose_message, yaw_rotation
 from . import lidar
 from .frames import CAMERA_CHANNELS, CAMERA_TIME_OFFSETS, LIDAR_CHANNEL, Tile, ego_pose_from_center, make_rig, \
-    pose_matrix, yaw_quaternion
+    pose_matrix
 from .render import BoxState, CameraRenderer, make_style
 from .simulate import SceneLog
 
@@ -81,10 +82,6 @@ class SceneRecords:
 
     tables: dict[str, list[dict]] = field(default_factory=dict)
     stats: dict = field(default_factory=dict)
-
-
-def _q(yaw: float) -> list[float]:
-    return [float(v) for v in yaw_quaternion(yaw).elements]
 
 
 def write_scene(job: SceneJob, log: SceneLog) -> SceneRecords:
@@ -168,7 +165,7 @@ def write_scene(job: SceneJob, log: SceneLog) -> SceneRecords:
             xy, yaw, _ = ego_pose(t)
             sd_tok = token(job.name, "sample_data", ch, k)
             ep_tok = token(job.name, "ego_pose", ch, k)
-            tables["ego_pose"].append({"token": ep_tok, "timestamp": ts, "rotation": _q(yaw),
+            tables["ego_pose"].append({"token": ep_tok, "timestamp": ts, "rotation": yaw_rotation(yaw),
                                        "translation": [float(xy[0]), float(xy[1]), 0.0]})
             cam = ch != LIDAR_CHANNEL
             sd_rows[ch].append({"token": sd_tok, "sample_token": sample_toks[k], "ego_pose_token": ep_tok,
@@ -186,7 +183,7 @@ def write_scene(job: SceneJob, log: SceneLog) -> SceneRecords:
             ann = {"token": token(job.name, "ann", a.track_id, k), "sample_token": sample_toks[k],
                    "translation": [float(c[0]), float(c[1]), float(c[2])],
                    "size": [float(a.size[1]), float(a.size[0]), float(a.size[2])],  # w, l, h
-                   "rotation": _q(yaw), "prev": "", "next": "",
+                   "rotation": yaw_rotation(yaw), "prev": "", "next": "",
                    "attribute_tokens": [token("attribute", "vehicle.moving" if v > 0.5 else "vehicle.stopped")],
                    "visibility_token": next(t for hi, t in VISIBILITY_BINS if frac < hi),
                    "num_lidar_pts": int(counts[j]), "num_radar_pts": 0}
@@ -220,14 +217,6 @@ def write_scene(job: SceneJob, log: SceneLog) -> SceneRecords:
              "annotations": n_annotations, "instances": len(instances),
              "mean_visibility": round(float(np.mean(visible_fracs)), 4) if visible_fracs else None}
     return SceneRecords(tables, stats)
-
-
-def pose_message(xy: np.ndarray, yaw: float, accel: float, speed: float, yaw_rate: float, utime: int) -> dict:
-    """One CAN-bus ``pose`` message: rear-axle global position, yaw, longitudinal and centripetal acceleration,
-    yaw rate (global, counter-clockwise) and forward speed (ego frame)."""
-    return {"accel": [float(accel), float(speed * yaw_rate), 9.81], "orientation": _q(yaw),
-            "pos": [float(xy[0]), float(xy[1]), 0.0], "rotation_rate": [0.0, 0.0, float(yaw_rate)], "utime": int(utime),
-            "vel": [float(speed), 0.0, 0.0]}
 
 
 def steer_feedback(front_wheel_angle: float) -> float:
