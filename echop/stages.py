@@ -58,18 +58,20 @@ def ensure_dataset(synth, log=print) -> Path:
 
     from tqdm import tqdm
 
-    from .synth.generate import generate
+    from .synth.generate import SYNTH_FORMAT, generate
 
     root = Path(synth.out)
     meta_path = root / "echop_synth.json"
     wanted = {k: v for k, v in asdict(synth).items() if k not in ("out", "workers", "overwrite")}
     if meta_path.is_file():
-        saved = (read_json(meta_path) or {}).get("config", {})
+        meta = read_json(meta_path) or {}
+        saved = meta.get("config", {})
         saved.setdefault("traffic", 1.0)  # datasets from before the traffic setting
-        if all(saved.get(k) == (list(v) if isinstance(v, tuple) else v) for k, v in wanted.items()):
+        same = all(saved.get(k) == (list(v) if isinstance(v, tuple) else v) for k, v in wanted.items())
+        if same and meta.get("format", 1) == SYNTH_FORMAT:
             log(f"[data] reusing {root} ({synth.scenes} scenes, seed {synth.seed}; delete it to regenerate)")
             return root
-        log(f"[data] {root} was generated with other settings; regenerating it")
+        log(f"[data] {root} was generated {'with other settings' if not same else 'by an older echop'}; regenerating it")
     elif root.exists() and any(root.iterdir()):
         raise InputError(f"{root} is not empty and holds no echop synthetic dataset (no echop_synth.json); "
                          f"it will not be overwritten: pass another --data folder")

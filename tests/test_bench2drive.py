@@ -217,15 +217,15 @@ def test_bad_agent_options_are_named(agent_module, weights, tmp_path, monkeypatc
 
 # ------------------------------------------------------------------------------------------ training data
 def _clip(root, frames: int = 40, speed: float = 5.0, turn_at: int | None = None):
-    """A hand-built Bench2Drive clip in CARLA's frames (world x forward along the road, y right, z up): the ego
-    drives +x at ``speed``; a car 10 m ahead drives the same; one truck stands 6 m to the right, unseen by the
-    LiDAR. ``command_near`` is LANEFOLLOW (4), LEFT (1) from frame ``turn_at``."""
+    """A hand-built Bench2Drive clip in CARLA's frames, all left-handed as CARLA records them (world x forward
+    along the road, y right, z up; the ego, the LiDAR and each camera x forward, y right, z up): the ego drives
+    +x at ``speed``; a car 10 m ahead drives the same; one truck stands 6 m to the right, unseen by the LiDAR.
+    ``command_near`` is LANEFOLLOW (4), LEFT (1) from frame ``turn_at``."""
     clip = root / "HardBreakRoute" / "Town12_Route7_Weather3"
     (clip / "anno").mkdir(parents=True)
-    l2e = np.eye(4)
-    l2e[:3, :3] = [[0, 1, 0], [1, 0, 0], [0, 0, 1]]  # LiDAR x right = CARLA y, LiDAR y forward = CARLA x
+    l2e = np.eye(4)  # the LiDAR's axes are the ego's
     l2e[:3, 3] = (-0.39, 0.0, 1.84)
-    cv2ego = np.array([[0, 0, 1], [1, 0, 0], [0, -1, 0]], float)  # OpenCV camera -> CARLA ego (front camera)
+    cv2ego = np.eye(3)  # the front camera looks forward: its (Unreal) axes are the ego's
     K = np.array([[114.25, 0, 80], [0, 114.25, 45], [0, 0, 1]])  # FOV 70 at the 160 x 90 fixture images
     for name, folder in (("CAM_FRONT", "rgb_front"), ("CAM_FRONT_LEFT", "rgb_front_left"), ("CAM_FRONT_RIGHT", "rgb_front_right"),
                          ("CAM_BACK", "rgb_back"), ("CAM_BACK_LEFT", "rgb_back_left"), ("CAM_BACK_RIGHT", "rgb_back_right")):
@@ -288,6 +288,8 @@ def test_bench2drive_annotations_become_infos_in_echops_layout(tmp_path):
     assert first["gt_boxes"][car][:2] == pytest.approx([0.0, 10.39], abs=1e-6)
     assert first["gt_boxes"][car][3:5] == pytest.approx([1.8, 4.0])  # w, l from the half extents
     assert first["valid_flag"].tolist() == [True, False]  # the truck has no LiDAR points
+    # CARLA's y right is the LiDAR's x right: the truck 6 m to the right of the road, 6 m ahead of the ego's centre
+    assert first["gt_boxes"][1 - car][:2] == pytest.approx([6.0, 6.39], abs=1e-6)
     fut, mask, kept = agent_futures(first)  # evaluation reads them as it reads nuScenes infos
     assert len(kept) == 1 and fut[:, 0, 1] == pytest.approx(10.39 + 2.5 * np.arange(1, 7), abs=1e-6)
     assert fut[0, 0, 2] == pytest.approx(math.pi / 2, abs=1e-6)  # heading along the LiDAR's y axis (nuScenes yaw)

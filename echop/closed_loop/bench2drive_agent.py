@@ -33,7 +33,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..data.infos import CAMERAS
+from ..data.infos import CAMERAS, steer_feedback
 from ..labels import roadoption_to_index
 from .agents import FrameQueue, plan_from_infos, planning_info
 from .pid import PIDConfig, PIDController
@@ -220,8 +220,8 @@ class EchoPAgent(AutonomousAgent):
             jpegs = {cam: jpeg_round_trip(np.asarray(input_data[cam][1])) for cam in CAMERAS}
             info = planning_info(f"b2d-{self.step}", "bench2drive-route", self.step, xy, yaw, prev_xy, prev_yaw,
                                  accel=float(accel[0]), speed=speed, yaw_rate=float(-gyro[2]),
-                                 steer=self.last_steer * 15.0, location="carla", jpegs=jpegs, cams=self.calibrations,
-                                 his=his, command=command)
+                                 steer=steer_feedback(-self.last_steer),  # CARLA's steer is > 0 right
+                                 location="carla", jpegs=jpegs, cams=self.calibrations, his=his, command=command)
             plan = plan_from_infos(self.model, self.cfg, self.queue.add(self.step, info))
         steer, throttle, brake, meta = self.pid.control(plan, speed, target)
         self.last_steer = steer

@@ -5,9 +5,11 @@ Layout read: ``<root>/**/<clip>/anno/NNNNN.json.gz`` (one per 10 Hz frame) besid
 Keyframes are every 5th frame (2 Hz, as the Zoo's ``sample_interval``). Per keyframe:
 
 * frames: the anno's own matrices (``sensors.LIDAR_TOP.world2lidar``, ``lidar2ego``, each camera's
-  ``cam2ego`` and ``intrinsic``). CARLA's world and ego frames are left-handed; ``global`` and ``ego`` here
-  are their y-flipped twins wherever the matrices mirror, so every pose is a rotation (a quaternion, as in
-  nuScenes); camera -> LiDAR (``inv(lidar2ego) @ cam2ego``) needs no flip;
+  ``cam2ego`` and ``intrinsic``), made right-handed as Bench2DriveZoo's ``mmcv/datasets/prepare_B2D.py``
+  makes them. Every raw frame is CARLA's, left-handed: the world (y mirrored against ``global``), the ego and
+  the LiDAR (x forward, y right, z up), and each camera (Unreal's axes: x forward, y right, z up). Here
+  ``global`` = F world, ``ego`` = F ego (x forward, y left), ``lidar`` the nuScenes LiDAR (x right, y forward)
+  and each camera the OpenCV one (x right, y down, z forward), F = diag(1, -1, 1);
 * ego futures / history: the LiDAR origins of the keyframes 0.5 s apart, in the current LiDAR frame (the
   Zoo's ``lidar`` mode); the command from ``command_near`` by the agent's mapping (a) (``roadoption``), or
   VAD's final-waypoint rule (``vad``);
@@ -32,7 +34,7 @@ from pyquaternion import Quaternion
 
 from .. import __version__
 from ..labels import FUTURE_STEPS, roadoption_to_index, vad_command
-from .infos import CAMERAS, INFO_FORMAT, InfoError, ego_status, yaw_rotation
+from .infos import CAMERAS, INFO_FORMAT, InfoError, ego_status, steer_feedback, yaw_rotation
 
 CAMERA_FOLDERS = {"CAM_FRONT": "rgb_front", "CAM_FRONT_LEFT": "rgb_front_left", "CAM_FRONT_RIGHT": "rgb_front_right",
                   "CAM_BACK": "rgb_back", "CAM_BACK_LEFT": "rgb_back_left", "CAM_BACK_RIGHT": "rgb_back_right"}
@@ -68,27 +70,34 @@ def find_clips(root: Path) -> list[Path]:
     return clips
 
 
+F = np.diag([1.0, -1.0, 1.0, 1.0])  # CARLA's left-handed frames <-> their right-handed twins (y mirrored)
+LH_LIDAR_TO_LIDAR = np.array([[0.0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])  # (fwd, right) -> (right, fwd)
+LIDAR_TO_EGO = np.array([[0.0, 1, 0, 0], [-1, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])  # nuScenes LiDAR -> ego axes
+OPENCV_TO_UE4 = np.array([[0.0, 0, 1, 0], [1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]])  # camera axes, prepare_B2D's
+
+
 class Frame:
-    """One 10 Hz annotation with its frames resolved: lidar2global [4, 4] (proper rotation), ego2global."""
+    """One 10 Hz annotation with its frames made right-handed: world2lidar, lidar2global, lidar2ego and
+    ego2global [4, 4] (proper rotations; ``lidar`` is the nuScenes LiDAR frame, ``global`` the y-mirrored world)."""
 
     def __init__(self, clip: Path, index: int, path: Path):
         self.clip, self.index, self.path = clip, index, path
         a = self.anno = _read(path)
-        self.world2lidar = _m(a, "sensors", "LIDAR_TOP", "world2lidar", path=path)
-        self.lidar2ego = _m(a, "sensors", "LIDAR_TOP", "lidar2ego", path=path)
-        lidar2world = np.linalg.inv(self.world2lidar)
-        self.flip = np.diag([1.0, -1.0, 1.0, 1.0]) if np.linalg.det(lidar2world[:3, :3]) < 0 else np.eye(4)
-        self.lidar2global = self.flip @ lidar2world
-        # CARLA's ego frame is left-handed too (y right): its right-handed twin (y left) for the ego pose.
-        mirror = np.linalg.det(self.lidar2ego[:3, :3]) < 0
-        self.lidar2ego_rh = np.diag([1.0, -1.0, 1.0, 1.0]) @ self.lidar2ego if mirror else self.lidar2ego
-        self.ego2global = self.lidar2global @ np.linalg.inv(self.lidar2ego_rh)
+        self.world2lidar = LH_LIDAR_TO_LIDAR @ _m(a, "sensors", "LIDAR_TOP", "world2lidar", path=path) @ F  # global -> lidar
+        self.lidar2global = np.linalg.inv(self.world2lidar)
+        self.lidar2ego = F @ _m(a, "sensors", "LIDAR_TOP", "lidar2ego", path=path) @ F @ LIDAR_TO_EGO
+        self.ego2global = self.lidar2global @ np.linalg.inv(self.lidar2ego)
         fwd = self.ego2global[:3, 0]
         self.yaw = math.atan2(fwd[1], fwd[0])
 
+    def cam2lidar(self, cam: str) -> np.ndarray:
+        """The OpenCV camera -> LiDAR [4, 4] of camera ``cam``."""
+        cam2ego = F @ _m(self.anno, "sensors", cam, "cam2ego", path=self.path) @ OPENCV_TO_UE4
+        return np.linalg.inv(self.lidar2ego) @ cam2ego
+
     def lidar_xy_in(self, other: "Frame") -> np.ndarray:
         """This frame's LiDAR origin in ``other``'s LiDAR frame [2]."""
-        return (np.linalg.inv(other.lidar2global) @ self.lidar2global[:, 3])[:2]
+        return (other.world2lidar @ self.lidar2global[:, 3])[:2]
 
 
 def _boxes(frame: Frame) -> dict[int, tuple[np.ndarray, float, np.ndarray, str, int]]:
@@ -98,9 +107,9 @@ def _boxes(frame: Frame) -> dict[int, tuple[np.ndarray, float, np.ndarray, str, 
         name = CLASS_NAMES.get(b.get("class"))
         if name is None or "world2vehicle" not in b and "world2ped" not in b:
             continue
-        w2v = np.asarray(b.get("world2vehicle", b.get("world2ped")), np.float64)
+        w2v = F @ np.asarray(b.get("world2vehicle", b.get("world2ped")), np.float64) @ F  # global -> vehicle
         v2l = frame.world2lidar @ np.linalg.inv(w2v)
-        centre = (frame.world2lidar @ np.array([*b["center"][:3], 1.0]))[:3]
+        centre = (frame.world2lidar @ F @ np.array([*b["center"][:3], 1.0]))[:3]
         fwd = v2l[:3, 0]
         ext = np.asarray(b["extent"], np.float64)[:3] * 2.0
         out[int(b["id"])] = (centre, math.atan2(fwd[1], fwd[0]), ext, name, int(b.get("num_points", 0)))
@@ -140,13 +149,12 @@ def _agents(cur: Frame, futures: list[Frame | None]) -> dict[str, np.ndarray]:
 def _can_and_lcf(cur: Frame, prev: Frame | None, timestamp: int) -> tuple[np.ndarray, np.ndarray]:
     """can_bus and ego_lcf_feat from the anno's motion, by the builder the agent uses live."""
     a = cur.anno
-    acc = np.asarray(a.get("acceleration", [0.0, 0.0, 0.0]), np.float64)[:3]
-    fwd_world = np.linalg.inv(cur.world2lidar) @ cur.lidar2ego @ np.array([1.0, 0.0, 0.0, 0.0])  # ego x in world
+    acc = F[:3, :3] @ np.asarray(a.get("acceleration", [0.0, 0.0, 0.0]), np.float64)[:3]  # world -> global
     w = float(np.asarray(a.get("angular_velocity", [0.0, 0.0, 0.0]), np.float64)[2])
-    yaw_rate = -math.radians(w) if cur.flip[1, 1] < 0 else math.radians(w)  # CARLA deg/s -> global rad/s
-    steer = float(a.get("steer") or 0.0) * 15.0  # as the agent reports it (its last steer x 15)
+    yaw_rate = -math.radians(w)  # CARLA: deg/s, > 0 clockwise; global: rad/s, > 0 counter-clockwise
+    steer = steer_feedback(-float(a.get("steer") or 0.0))  # CARLA's steer is > 0 right; as the agent reports it
     return ego_status(cur.ego2global[:2, 3], cur.yaw, None if prev is None else prev.ego2global[:2, 3],
-                      None if prev is None else prev.yaw, float(acc @ fwd_world[:3]), float(a.get("speed") or 0.0),
+                      None if prev is None else prev.yaw, float(acc @ cur.ego2global[:3, 0]), float(a.get("speed") or 0.0),
                       yaw_rate, steer, "carla", timestamp)
 
 
@@ -179,16 +187,15 @@ def clip_infos(clip: Path, command_rule: str = "roadoption") -> list[dict]:
         cams = {}
         for cam in CAMERAS:
             img = clip / "camera" / CAMERA_FOLDERS[cam] / f"{cur.index:05d}.jpg"
-            cam2ego = _m(cur.anno, "sensors", cam, "cam2ego", path=cur.path)
-            s2l = np.linalg.inv(cur.lidar2ego) @ cam2ego
+            s2l = cur.cam2lidar(cam)
             cams[cam] = {"data_path": str(img), "type": cam, "sensor2lidar_rotation": s2l[:3, :3],
                          "sensor2lidar_translation": s2l[:3, 3],
                          "cam_intrinsic": _m(cur.anno, "sensors", cam, "intrinsic", path=cur.path)}
-        l2e_q = Quaternion(matrix=cur.lidar2ego_rh[:3, :3], atol=1e-6)
+        l2e_q = Quaternion(matrix=cur.lidar2ego[:3, :3], atol=1e-6)
         info = {"token": f"{clip.name}/{cur.index:05d}", "scene_token": str(clip), "scene_name": clip.name,
                 "timestamp": timestamp, "frame_idx": k, "map_location": "carla", "can_bus": can,
                 "fut_valid_flag": all(f is not None for f in fut), "cams": cams,
-                "lidar2ego_translation": cur.lidar2ego_rh[:3, 3].tolist(), "lidar2ego_rotation": list(l2e_q.elements),
+                "lidar2ego_translation": cur.lidar2ego[:3, 3].tolist(), "lidar2ego_rotation": list(l2e_q.elements),
                 "ego2global_translation": [*map(float, cur.ego2global[:2, 3]), 0.0],
                 "ego2global_rotation": yaw_rotation(cur.yaw),
                 "gt_ego_fut_trajs": np.diff(pos, axis=0).astype(np.float32), "gt_ego_fut_masks": mask,

@@ -25,7 +25,7 @@ from ..errors import InputError
 from ..labels import FUTURE_STEPS, vad_command
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
-INFO_FORMAT = 1  # bump when the content of an info changes
+INFO_FORMAT = 2  # bump when the content of an info changes (2: the steering sign of ego_lcf_feat curvature)
 PC_RANGE = (-15.0, -30.0, -2.0, 15.0, 30.0, 2.0)  # VAD/SSR: x (lateral), y (longitudinal), z [m], lidar frame
 HIS_STEPS = 2
 EGO_LENGTH, EGO_WIDTH = 4.084, 1.85
@@ -153,6 +153,15 @@ def pose_message(xy: np.ndarray, yaw: float, accel: float, speed: float, yaw_rat
     return {"accel": [float(accel), float(speed * yaw_rate), 9.81], "orientation": yaw_rotation(yaw),
             "pos": [float(xy[0]), float(xy[1]), 0.0], "rotation_rate": [0.0, 0.0, float(yaw_rate)], "utime": int(utime),
             "vel": [float(speed), 0.0, 0.0]}
+
+
+STEER_RATIO = 15.0  # steering-wheel angle / front-wheel angle
+
+
+def steer_feedback(front_wheel_angle: float) -> float:
+    """The ``steeranglefeedback`` value of a front-wheel angle [rad], both > 0 turning **left**: the
+    steering-wheel angle, as the devkit's CAN bus README defines it ("positive values indicate left turns")."""
+    return float(front_wheel_angle * STEER_RATIO)
 
 
 def can_bus_from_messages(chosen: dict, nxt: dict) -> np.ndarray:

@@ -36,6 +36,7 @@ from .writer import CHANNELS, SceneJob, SceneRecords, static_tables, write_scene
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log", "scene",
           "sample", "sample_data", "sample_annotation", "map")
 CAN_BUS_BLACKLIST = set(range(161, 169)) | set(range(170, 177)) | set(range(309, 315))
+SYNTH_FORMAT = 2  # bump when what a dataset holds changes (2: steeranglefeedback > 0 for left turns)
 MAX_ATTEMPTS = 8  # re-simulations allowed per scene when the expert crashes
 SCENE_TAIL = 1.2  # [s] simulated after the last keyframe (camera offsets, CAN bus)
 
@@ -172,7 +173,7 @@ def generate(cfg: SynthConfig, progress=None) -> dict:
             with open(tmp / cfg.version / f"{name}.json", "w") as f:
                 json.dump(tables[name], f, indent=0, separators=(",", ":"))
         val = [s["name"] for i, s in enumerate(stats) if _is_val(i, cfg)]
-        summary = {"generator": "echop.synth", "echop_version": __version__, "config": asdict(cfg) | {"out": None},
+        summary = {"generator": "echop.synth", "format": SYNTH_FORMAT, "echop_version": __version__, "config": asdict(cfg) | {"out": None},
                    "version": cfg.version, "locations": dict(LOCATIONS),
                    "split": {"train": [s["name"] for s in stats if s["name"] not in val], "val": val},
                    "scenes": stats}

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..data.infos import pose_message, yaw_rotation
+from ..data.infos import pose_message, steer_feedback, yaw_rotation
 from . import lidar
 from .frames import CAMERA_CHANNELS, CAMERA_TIME_OFFSETS, LIDAR_CHANNEL, Tile, ego_pose_from_center, make_rig, \
     pose_matrix
@@ -25,7 +25,6 @@ from .simulate import SceneLog
 
 KEYFRAME_DT = 0.5  # [s]
 ANNOTATION_RANGE = 60.0  # [m] NPCs closer than this to the ego are annotated
-STEER_RATIO = 15.0  # steering-wheel angle / front-wheel angle
 BASE_TIME_US = 1533110400_000000  # 2018-08-01 08:00 UTC
 VISIBILITY_BINS = ((0.4, "1"), (0.6, "2"), (0.8, "3"), (1.01, "4"))  # upper bound -> visibility token
 CATEGORIES = (  # nuScenes-lidarseg order: position == index (spec nuscenes_format.md section 1.5)
@@ -219,11 +218,6 @@ def write_scene(job: SceneJob, log: SceneLog) -> SceneRecords:
     return SceneRecords(tables, stats)
 
 
-def steer_feedback(front_wheel_angle: float) -> float:
-    """``steeranglefeedback`` value: the steering-wheel angle of a front-wheel angle (world frame, > 0 right)."""
-    return float(front_wheel_angle * STEER_RATIO)
-
-
 def _write_can_bus(root: Path, scene_name: str, log: SceneLog, ego_pose, us, key_times: list[float], tile: Tile) -> None:
     """``pose`` (50 Hz), ``steeranglefeedback`` (100 Hz), ``route`` and ``meta`` for one scene."""
     t_start, t_end = key_times[0] - 1.0, min(key_times[-1] + 1.0, (log.num_steps - 1) * log.dt)
@@ -234,7 +228,8 @@ def _write_can_bus(root: Path, scene_name: str, log: SceneLog, ego_pose, us, key
         _, _, v = log.ego_at(t)
         yaw_rate = -(log.ego_heading[i + 1] - log.ego_heading[i]) / log.dt  # global (counter-clockwise)
         pose.append(pose_message(xy, yaw, float(log.ego_accel[i]), float(v), float(yaw_rate), us(t)))
-    steer = [{"utime": us(t), "value": steer_feedback(log.ego_steer[min(int(round(t / log.dt)), log.num_steps - 1)])}
+    # the world's front-wheel angle is > 0 to the right, the CAN bus's steering > 0 to the left
+    steer = [{"utime": us(t), "value": steer_feedback(-log.ego_steer[min(int(round(t / log.dt)), log.num_steps - 1)])}
              for t in np.arange(t_start, t_end + 1e-9, 0.01)]
     route = tile.to_global(log.ego_pos[:: max(1, int(round(5.0 / max(log.ego_speed.mean() * log.dt, 0.1))))]).round(3).tolist()
     meta = {"pose": {"message_count": len(pose), "message_freq": 50.0},
