@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo readme-results test bench-synth bench-loader clean
+.PHONY: install demo readme-results test bench-synth bench-loader perf-page clean
 
 $(STAMP): requirements.txt pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -34,6 +34,10 @@ bench-synth: $(STAMP)
 
 bench-loader: $(STAMP)
 	$(PY) -m benchmarks.bench_loader
+
+# docs/performance.md's tables from the benchmarks' runs/bench/*.json (each benchmark writes its own)
+perf-page: $(STAMP)
+	$(PY) -m benchmarks.perf_page
 
 clean:
 	rm -rf $(VENV) data runs

@@ -1,6 +1,6 @@
 """Loader throughput (samples/s) of ``PlanningDataset`` through a torch DataLoader; prints JSON.
 
-    python -m benchmarks.bench_loader
+    python -m benchmarks.bench_loader [--out runs/bench/loader.json]
 
 Each sample is a full training item: 3 queue frames + the future frame = 24 JPEG decodes and resizes,
 photometric distortion and GridMask on the current frame. Measured with 0 and 2 workers, at the tiny
@@ -24,6 +24,8 @@ from echop.data.infos import load_infos
 from echop.data.prepare import prepare
 from echop.synth.generate import SynthConfig, generate
 
+from benchmarks.results import save
+
 SIZES = {"tiny": (160, 90), "paper": (640, 360)}
 
 
@@ -43,6 +45,7 @@ def throughput(infos, size, workers: int, n: int = 32) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sources", nargs="+", default=["640x360", "1600x900"], help="JPEG sizes to generate")
+    ap.add_argument("--out", help="JSON file for the result (default runs/bench/loader.json)")
     args = ap.parse_args()
     args.sources = [tuple(int(v) for v in s.split("x")) for s in args.sources]
     torch.set_num_threads(2)
@@ -60,6 +63,7 @@ def main() -> None:
                                            "workers": workers, "samples_per_s": round(sps, 2)})
                     print(json.dumps(out["results"][-1]), flush=True)
     print(json.dumps(out, indent=1))
+    save(out, "loader", args.out)
 
 
 if __name__ == "__main__":

@@ -2,8 +2,11 @@
 variants measured in this run, interleaved so that drifts of the machine affect both alike: a ratio is the
 median over rounds of the two variants' times in the same round.
 
-    python -m benchmarks.bench_model [--presets tiny paper] [--iters 3] [--skip-train-paper]
+    python -m benchmarks.bench_model [--presets tiny paper] [--iters 3] [--skip-train-paper] [--out FILE]
     python -m benchmarks.bench_model --presets      # the kernels only
+
+The whole result, with the host and the command, is also written to ``--out`` (runs/bench/model.json), from
+which ``python -m benchmarks.perf_page`` writes docs/performance.md's tables.
 
 1. Deformable attention alone at the paper's TSA and SCA shapes: the grid_sample reference against the gather
    path, forward and forward + backward (medians of at least 10 interleaved rounds: a round takes under a
@@ -16,6 +19,7 @@ median over rounds of the two variants' times in the same round.
    the backbone and encoder through torch.compile with frozen weights; its compile time is in warm_up_s),
    all under inference_mode, with the machine's sgemm rate timed in the same rounds (``SgemmProbe``);
    ``one_forward``: each variant's seconds, minor page faults and system CPU seconds in one more forward.
+   The tiny preset takes at least 20 rounds: its forward lasts milliseconds, so a few rounds are noise.
 3. Training step (forward + backward + AdamW) with cfc on and off, each with both attention paths; training
    samples/s at the tiny preset.
 4. ``malloc``: the fast eval forward and the (gather, cfc on) training step in two worker processes, one that
@@ -43,6 +47,7 @@ from echop.model.echop import PRESETS, EchoP
 from echop.model.winograd import WinogradConv2d
 from echop.runtime import keep_freed_memory
 
+from benchmarks.results import save
 from tests.test_model import make_batch
 
 
@@ -332,6 +337,7 @@ def main() -> None:
     ap.add_argument("--presets", nargs="*", default=["tiny", "paper"], help="none: the kernels only")
     ap.add_argument("--iters", type=int, default=3)
     ap.add_argument("--skip-train-paper", action="store_true", help="the paper training steps take minutes")
+    ap.add_argument("--out", help="JSON file for the whole result (default runs/bench/model.json)")
     args = ap.parse_args()
     torch.set_num_threads(2)
     keep_freed_memory()
@@ -342,7 +348,7 @@ def main() -> None:
     out["kernels"]["winograd"] = conv_timing(max(args.iters, 10))
     print(json.dumps({"winograd": out["kernels"]["winograd"]}), flush=True)
     for preset in args.presets:
-        out["eval_forward"][preset] = stage_latency(preset, args.iters)
+        out["eval_forward"][preset] = stage_latency(preset, args.iters if preset == "paper" else max(args.iters, 20))
         print(json.dumps({preset: out["eval_forward"][preset]}), flush=True)
         if preset == "paper" and args.skip_train_paper:
             continue
@@ -354,6 +360,7 @@ def main() -> None:
                                  for task in tasks}
     print(json.dumps({"malloc": out["malloc"]}), flush=True)
     print(json.dumps(out, indent=1))
+    save(out, "model", args.out)
 
 
 if __name__ == "__main__":

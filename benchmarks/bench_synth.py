@@ -1,6 +1,6 @@
 """Benchmark of the synthetic world; prints numbers, asserts nothing.
 
-    python -m benchmarks.bench_synth                 # all three measurements
+    python -m benchmarks.bench_synth [--out runs/bench/synth.json]   # all three measurements
     python -m benchmarks.bench_synth --summary DIR   # describe an existing dataset
 
 1. Generation speed on this machine: 24 scenes x 40 keyframes, 6 cameras at 640x360, 2 workers.
@@ -20,6 +20,8 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+
+from benchmarks.results import save
 
 
 def dir_size(path: Path) -> int:
@@ -89,6 +91,7 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=24)
     ap.add_argument("--keyframes", type=int, default=40)
     ap.add_argument("--expert-scenes", type=int, default=50)
+    ap.add_argument("--out", help="JSON file for the result (default runs/bench/synth.json)")
     args = ap.parse_args()
     if args.summary:
         print(json.dumps(summary(args.summary), indent=1))
@@ -110,6 +113,7 @@ def main() -> None:
     results["expert"] = expert_quality(args.expert_scenes)
     results["expert"]["seconds"] = round(time.time() - t0, 1)
     print(json.dumps(results, indent=1))
+    save(results, "synth", args.out)
 
 
 if __name__ == "__main__":

@@ -1,11 +1,12 @@
 """Training and evaluation throughput of the tiny preset on the CPU, and DDP with 2 gloo processes vs 1;
 prints JSON, asserts nothing.
 
-    python -m benchmarks.bench_train
+    python -m benchmarks.bench_train [--out runs/bench/train.json]
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
@@ -22,10 +23,15 @@ from echop.runtime import keep_freed_memory
 from echop.synth.generate import SynthConfig, generate
 from echop.train import train
 
+from benchmarks.results import save
+
 STEPS = 20
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", help="JSON file for the result (default runs/bench/train.json)")
+    args = ap.parse_args()
     keep_freed_memory()  # as the CLI, which the DDP run goes through
     out = {"cpu_count": os.cpu_count(), "preset": "tiny", "batch_per_process": 1}
     with tempfile.TemporaryDirectory() as tmp:
@@ -51,6 +57,7 @@ def main() -> None:
         out["train_ddp_2proc_gloo"] = {"steps": STEPS // 2, "samples": STEPS, "seconds_incl_startup": round(ddp, 2),
                                        "samples_per_s": round(STEPS / ddp, 2)}
     print(json.dumps(out, indent=1))
+    save(out, "train", args.out)
 
 
 if __name__ == "__main__":

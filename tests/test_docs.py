@@ -7,9 +7,12 @@ import argparse
 import contextlib
 import dataclasses
 import io
+import json
 import re
 import shlex
 from pathlib import Path
+
+import pytest
 
 from echop import config
 from echop.ablate import ABLATIONS
@@ -163,3 +166,78 @@ def test_a_stale_command_is_found(tmp_path):
         "page.md: `model.no_such_key=1`: model.no_such_key=1 (unknown config key 'model.no_such_key'; valid keys here: "
         + ", ".join(sorted(f.name for f in dataclasses.fields(config.ModelConfig))) + ")",
     ]
+
+
+# --- the performance page's tables come from the benchmark's JSON -----------------------------------------
+
+def bench_result(forward_s: float = 1.7) -> dict:
+    """A ``bench_model --out`` result with every part perf_page reads (numbers made up for the test)."""
+    from benchmarks.perf_page import STAGES, VARIANTS
+
+    stage = {v: 0.4 for v in VARIANTS} | {f"speedup_{v}": 1.5 for v in VARIANTS[1:]} | {"machine_sgemm_gmac_s": 80.0}
+    ev = {k: dict(stage) for k in STAGES} | {"max_abs_traj_diff_m": {v: 1e-7 for v in VARIANTS[1:]}}
+    ev["forward_s"]["fast"] = forward_s
+    grads = ("out", "grad_value", "grad_loc", "grad_weights")
+    kernel = {"forward_speedup": 6.0, "fwd_bwd_speedup": 4.0, "max_abs_diff": dict.fromkeys(grads, 1e-6),
+              "max_abs_of_reference": dict.fromkeys(grads, 25.0)}
+    conv = {"preset": "paper", "channels": 256, "map": [24, 40], "direct_s": 0.03, "winograd_s": 0.02,
+            "winograd_speedup": 1.5, "max_abs_diff_from_float64": {"winograd": 3e-5}, "max_abs_of_output": 3.0}
+    train = {f"cfc_{c}_{i}_s": 0.2 for c in ("on", "off") for i in ("reference", "gather")} | {"cfc_on_over_off": 1.05}
+    timed = {"s": 1.0, "minor_faults": 10, "system_s": 0.0}
+    return {"host": {"cpu": "Test CPU", "cores": 2, "torch": "2.x", "date": "2026-01-01"},
+            "command": "python -m benchmarks.bench_model", "kernels": {"tsa": kernel, "sca": kernel, "winograd": [conv]},
+            "eval_forward": {"paper": ev, "tiny": ev}, "train_step": {"tiny": train, "paper": train},
+            "malloc": {"paper": {"eval_forward": {"kept": timed, "glibc_default": timed, "kept_speedup": 1.0}}}}
+
+
+def bf16_result() -> dict:
+    runs = {a: {"eval_s": s, "l2_avg_uniad": 1.2, "l2_avg_vad": 0.7, "cr_avg_uniad": 0.65, "L_curbev": 0.02,
+                "num_samples": 102} for a, s in (("none", 20.0), ("bf16", 30.0))}
+    model = runs | {"plans_moved_mean_m": 0.01, "plans_moved_max_m": 0.05, "slowdown": 1.5}
+    return {"host": {"cpu": "Test CPU", "cores": 2, "torch": "2.x", "date": "2026-01-01", "avx512_bf16": True, "amx": False},
+            "command": "python -m benchmarks.bench_bf16", "run": "runs/demo", "models": {"EchoP": model, "SSR": model}}
+
+
+def all_results() -> dict:
+    """Every benchmark's result, as perf_page reads them (numbers made up for the test)."""
+    meta = {"host": {"cpu": "Test CPU", "cores": 2, "torch": "2.x", "date": "2026-01-01"}, "command": "python -m …"}
+    loader = meta | {"results": [{"source": "640x360", "preset": "tiny", "size": "160x90", "workers": w,
+                                  "samples_per_s": 50.0 + w} for w in (0, 2)]}
+    synth = meta | {"generation": {"scenes": 24, "keyframes": 960, "image_size": "640x360", "workers": 2, "seconds": 80.0,
+                                   "keyframes_per_s": 12.0},
+                    "dataset": {"mb_per_keyframe": 0.28, "rejected_expert_attempts": 1,
+                                "commands": {"right": 0.14, "left": 0.13, "straight": 0.73, "keyframes": 936}},
+                    "expert": {"all": {"scenes": 50, "collision_rate": 0.0, "offroad_scene_rate": 0.0, "route_completion": 0.9}}}
+    train = meta | {"train_1proc": {"steps": 20, "samples_per_s": 4.4}, "eval": {"samples": 20, "samples_per_s": 3.0},
+                    "train_ddp_2proc_gloo": {"samples_per_s": 1.4}}
+    return {"model": bench_result(), "bf16": bf16_result(), "loader": loader, "synth": synth, "train": train}
+
+
+def test_the_performance_page_is_written_from_the_benchmarks_json(tmp_path):
+    from benchmarks.perf_page import BLOCK, TABLES, main, render
+
+    page = (ROOT / "docs" / "performance.md").read_text()
+    assert sorted(m.group(2) for m in BLOCK.finditer(page)) == sorted(TABLES)  # every table has its place
+    once, kept = render(page, all_results())
+    assert kept == [] and render(once, all_results()) == (once, [])
+    assert "| eval forward, median | 0.400 s | 0.400 s | 1.70 s |" in once and "20.0 / 20.0 s | 30.0 / 30.0 s" in once
+    assert "| 640x360 | 160x90 (tiny) | 50.0 samples/s | 52.0 samples/s |" in once and "80 s (12.0 keyframes/s)" in once
+    assert BLOCK.sub("", once) == BLOCK.sub("", page)  # the prose around the tables is left alone
+    assert "| eval forward ≤ 2.2 s (fast, median) | 1.70 s | met |" in once
+    assert "| eval forward ≤ 2.2 s (fast, median) | 2.40 s | **missed** |" in render(page, {"model": bench_result(2.4)})[0]
+    assert sorted(render(once, {"model": bench_result()})[1]) == ["bf16", "loader", "synth", "train"]  # kept as they were
+    # A run without the paper preset fills nothing and names what it lacks.
+    partial = bench_result()
+    del partial["eval_forward"]["paper"], partial["malloc"]["paper"]
+    with pytest.raises(ValueError, match="paper-inference .*'paper'"):
+        render(page, {"model": partial})
+    doc, results = tmp_path / "performance.md", tmp_path / "bench"
+    doc.write_text(page)
+    results.mkdir()
+    assert main(["--results", str(results), "--page", str(doc)]) == 2  # no results at all
+    (results / "model.json").write_text(json.dumps(partial))
+    assert main(["--results", str(results), "--page", str(doc)]) == 2 and doc.read_text() == page
+    (results / "model.json").write_text("{not json")
+    assert main(["--results", str(results), "--page", str(doc)]) == 2 and doc.read_text() == page
+    (results / "model.json").write_text(json.dumps(bench_result()))
+    assert main(["--results", str(results), "--page", str(doc)]) == 0 and "1.70 s | met" in doc.read_text()
