@@ -2,7 +2,7 @@
 ``runs/bench/{model,bf16,loader,synth,train}.json`` from ``bench_model``, ``bench_bf16``, ``bench_loader``,
 ``bench_synth`` and ``bench_train``.
 
-    python -m benchmarks.perf_page [--results runs/bench] [--page docs/performance.md]
+    python -m benchmarks.perf_page [--results runs/bench] [--page docs/performance.md --page README.md]
 
 Each table sits between ``<!-- perf:NAME -->`` and ``<!-- /perf:NAME -->`` in the page and is replaced
 whole; the prose around it is left alone. The tables of a benchmark whose JSON file does not exist are
@@ -163,11 +163,23 @@ def train_throughput(r: dict) -> str:
     ]) + f"\n\n{source(r)}."
 
 
+def speed_summary(r: dict) -> str:
+    """The README's lines on speed."""
+    k, e = r["kernels"], r["eval_forward"]["paper"]["forward_s"]
+    return (f"* At the paper preset, the gather deformable attention is faster than mmcv's `grid_sample` formulation:\n"
+            f"  ×{k['tsa']['forward_speedup']:.2f} forward and ×{k['tsa']['fwd_bwd_speedup']:.2f} forward + backward for TSA, "
+            f"×{k['sca']['forward_speedup']:.2f} and ×{k['sca']['fwd_bwd_speedup']:.2f} for SCA, within "
+            f"{max(k[n]['max_abs_diff']['out'] for n in ('tsa', 'sca')):.1e} of it.\n"
+            f"* The eval forward takes {_s(e['fast'])} against the reference's {_s(e['reference'])} "
+            f"(×{e['speedup_fast']:.2f}, median of same-round ratios).\n"
+            f"* Measured by `{r['command']}` on {r['host']['date']} ({r['host']['cpu']}, {r['host']['cores']} cores).")
+
+
 TABLES = {"paper-inference": ("model", lambda r: inference(r, "paper")), "tiny-inference": ("model", lambda r: inference(r, "tiny")),
           "attention-speed": ("model", attention_speed), "attention-agreement": ("model", attention_agreement),
           "targets": ("model", targets), "winograd": ("model", winograd), "training": ("model", training),
           "malloc": ("model", malloc), "bf16": ("bf16", bf16), "loader": ("loader", loader), "synth": ("synth", synth),
-          "train": ("train", train_throughput)}
+          "train": ("train", train_throughput), "speed-summary": ("model", speed_summary)}
 BLOCK = re.compile(r"(<!-- perf:([\w-]+) -->\n).*?(\n<!-- /perf:\2 -->)", re.S)
 
 
@@ -200,7 +212,8 @@ def render(page: str, results: dict[str, dict]) -> tuple[str, list[str]]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--results", default="runs/bench", help="folder of the benchmarks' <name>.json files")
-    ap.add_argument("--page", default="docs/performance.md")
+    ap.add_argument("--page", action="append", help="a page holding perf blocks; repeatable "
+                    "(default: docs/performance.md and README.md)")
     args = ap.parse_args(argv)
     files = {bench: Path(args.results) / f"{bench}.json" for bench in sorted({b for b, _ in TABLES.values()})}
     results = {}
@@ -213,18 +226,23 @@ def main(argv: list[str] | None = None) -> int:
                 return 2
     if not results:
         print(f"perf_page: no benchmark results in {args.results} ({', '.join(p.name for p in files.values())}); "
-              f"run the benchmarks first (see {args.page})", file=sys.stderr)
+              f"run the benchmarks first (see docs/performance.md)", file=sys.stderr)
         return 2
+    pages = [Path(p) for p in args.page or ("docs/performance.md", "README.md")]
     try:
-        page, kept = render(Path(args.page).read_text(), results)
+        rendered = {p: render(p.read_text(), results) for p in pages}  # all pages checked before any is written
     except ValueError as e:
-        print(f"perf_page: {e}; the page is unchanged", file=sys.stderr)
+        print(f"perf_page: {e}; no page was changed", file=sys.stderr)
         return 2
-    Path(args.page).write_text(page)
-    print(f"updated the tables of {args.page} from {', '.join(str(files[k]) for k in results)}"
+    except OSError as e:
+        print(f"perf_page: cannot read {e.filename} ({e.strerror}); pass --page", file=sys.stderr)
+        return 2
+    for path, (text, _) in rendered.items():
+        path.write_text(text)
+    kept = sorted({name for _, names in rendered.values() for name in names})
+    print(f"updated the tables of {', '.join(map(str, pages))} from {', '.join(str(files[k]) for k in results)}"
           + (f"; left as they were (no JSON): {', '.join(kept)}" if kept else ""))
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -216,8 +216,8 @@ def all_results() -> dict:
 def test_the_performance_page_is_written_from_the_benchmarks_json(tmp_path):
     from benchmarks.perf_page import BLOCK, TABLES, main, render
 
-    page = (ROOT / "docs" / "performance.md").read_text()
-    assert sorted(m.group(2) for m in BLOCK.finditer(page)) == sorted(TABLES)  # every table has its place
+    page = (ROOT / "docs" / "performance.md").read_text() + (ROOT / "README.md").read_text()
+    assert sorted(m.group(2) for m in BLOCK.finditer(page)) == sorted(TABLES)  # every table has its place, once
     once, kept = render(page, all_results())
     assert kept == [] and render(once, all_results()) == (once, [])
     assert "| eval forward, median | 0.400 s | 0.400 s | 1.70 s |" in once and "20.0 / 20.0 s | 30.0 / 30.0 s" in once
@@ -234,10 +234,12 @@ def test_the_performance_page_is_written_from_the_benchmarks_json(tmp_path):
     doc, results = tmp_path / "performance.md", tmp_path / "bench"
     doc.write_text(page)
     results.mkdir()
-    assert main(["--results", str(results), "--page", str(doc)]) == 2  # no results at all
+    args = ["--results", str(results), "--page", str(doc)]
+    assert main(args) == 2  # no results at all
     (results / "model.json").write_text(json.dumps(partial))
-    assert main(["--results", str(results), "--page", str(doc)]) == 2 and doc.read_text() == page
+    assert main(args) == 2 and doc.read_text() == page
     (results / "model.json").write_text("{not json")
-    assert main(["--results", str(results), "--page", str(doc)]) == 2 and doc.read_text() == page
+    assert main(args) == 2 and doc.read_text() == page
     (results / "model.json").write_text(json.dumps(bench_result()))
-    assert main(["--results", str(results), "--page", str(doc)]) == 0 and "1.70 s | met" in doc.read_text()
+    assert main([*args, "--page", str(tmp_path / "missing.md")]) == 2 and doc.read_text() == page
+    assert main(args) == 0 and "1.70 s | met" in doc.read_text() and "takes 1.70 s against the reference's 0.400 s" in doc.read_text()
