@@ -120,7 +120,8 @@ def bf16(r: dict) -> str:
 
 def malloc(r: dict) -> str:
     def cell(m: dict) -> str:
-        return f"{_s(m['s'])}, {m['minor_faults']:,.0f} page faults, {m['system_s']:.2f} s system".replace(",", " ", 1)
+        faults = f"{m['minor_faults']:,.0f}".replace(",", " ")
+        return f"{_s(m['s'])}, {faults} page faults, {m['system_s']:.2f} s system"
     rows = [[f"{p}: {'eval forward (fast)' if task == 'eval_forward' else 'training step (cfc on, gather)'}",
              cell(m["glibc_default"]), cell(m["kept"]), f"×{m['kept_speedup']:.2f}"]
             for p, tasks in r["malloc"].items() for task, m in tasks.items()]
