@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import tempfile
 import time
 from pathlib import Path
@@ -49,7 +48,7 @@ def main() -> None:
     args = ap.parse_args()
     args.sources = [tuple(int(v) for v in s.split("x")) for s in args.sources]
     torch.set_num_threads(2)
-    out = {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(), "results": []}
+    out = {"torch_threads": torch.get_num_threads(), "results": []}  # the host: benchmarks.results
     with tempfile.TemporaryDirectory() as tmp:
         for src in args.sources:
             root = Path(tmp) / f"synth{src[0]}"

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import tempfile
 import time
 from collections import Counter
@@ -98,7 +97,7 @@ def main() -> None:
         return
     from echop.synth.generate import SynthConfig, generate
 
-    results = {"cpu_count": os.cpu_count()}
+    results = {}  # the host: benchmarks.results
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "synth"
         t0 = time.time()

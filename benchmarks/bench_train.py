@@ -33,7 +33,7 @@ def main() -> None:
     ap.add_argument("--out", help="JSON file for the result (default runs/bench/train.json)")
     args = ap.parse_args()
     keep_freed_memory()  # as the CLI, which the DDP run goes through
-    out = {"cpu_count": os.cpu_count(), "preset": "tiny", "batch_per_process": 1}
+    out = {"preset": "tiny", "batch_per_process": 1}  # the host: benchmarks.results
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "synth"
         generate(SynthConfig(out=str(root), scenes=5, seed=0, keyframes=20, width=160, height=90))

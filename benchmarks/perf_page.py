@@ -245,5 +245,6 @@ def main(argv: list[str] | None = None) -> int:
           + (f"; left as they were (no JSON): {', '.join(kept)}" if kept else ""))
     return 0
 
+
 if __name__ == "__main__":
     sys.exit(main())

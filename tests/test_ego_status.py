@@ -128,11 +128,11 @@ def drive_scene(tmp_path_factory):
     from echop.synth.roadgeom import RoadGeometry
     from echop.synth.simulate import SceneLog
 
-    tile = {}
+    start = {}
 
     def drive(world, seed, duration):
         t = layout()[0][world.variant].tile
-        tile["p0"] = p0 = t.to_global(np.array([100.0, 0.0]))
+        start["p0"] = p0 = t.to_global(np.array([100.0, 0.0]))
         dt = 0.02  # the pose messages' spacing: every message falls on a logged step
         pos, heading, speed, accel, steer = in_world(np.arange(0.0, T_END + 1e-9, dt), p0, t)
         return SceneLog(family="highway", variant=world.variant, seed=seed, dt=dt, ego_pos=pos, ego_heading=heading,
@@ -141,17 +141,14 @@ def drive_scene(tmp_path_factory):
                         geometry=RoadGeometry(world.road.network, world.ped_crossings, world.junction_edges))
 
     root = tmp_path_factory.mktemp("ego_status") / "nuscenes"
-    mp = pytest.MonkeyPatch()
-    mp.setattr(gen, "simulate", drive)
-    try:
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(gen, "simulate", drive)
         summary = gen.generate(gen.SynthConfig(out=str(root), scenes=1, keyframes=KEYFRAMES, width=32, height=18,
                                                families=("highway",), workers=1))
-    finally:
-        mp.undo()
     paths = prepare(str(root), summary["version"], str(root.parent / "infos.pkl"), ("train",), log=lambda *_: None)
     infos, _ = load_infos(paths["train"], str(root))
     assert infos[0]["map_location"] == "boston-seaport"  # no Singapore sign flip of the curvature here
-    return infos, tile["p0"]
+    return infos, start["p0"]
 
 
 def test_devkit_infos_hold_the_drives_ego_status(drive_scene):

@@ -143,9 +143,8 @@ class ModelPolicy(WaypointPolicy):
         cams = {cam: (np.linalg.inv(lidar2ego) @ ep.rig[cam].sensor_to_ego(), ep.rig[cam].intrinsic) for cam in CAMERAS}
         return planning_info(f"{ep.route.route_id}-{tick}", ep.route.route_id, tick, xy, yaw, prev_xy, prev_yaw,
                              accel=ep.log["accel"][-1], speed=v, yaw_rate=yaw_rate,
-                             steer=steer_feedback(-ep.log["steer"][-1]),  # the world's steering is > 0 right
-                             location=ep.location, jpegs=self.blank or ep.render(), cams=cams,
-                             his=history_offsets(ep, tick), command=command)
+                             steer=steer_feedback(ep.log["steer"][-1]), location=ep.location,
+                             jpegs=self.blank or ep.render(), cams=cams, his=history_offsets(ep, tick), command=command)
 
     def plan(self, ep: Episode, command: int) -> np.ndarray:
         return plan_from_infos(self.model, self.cfg, self.queue.add(ep.tick, self.frame_info(ep, command)))

@@ -220,8 +220,7 @@ class EchoPAgent(AutonomousAgent):
             jpegs = {cam: jpeg_round_trip(np.asarray(input_data[cam][1])) for cam in CAMERAS}
             info = planning_info(f"b2d-{self.step}", "bench2drive-route", self.step, xy, yaw, prev_xy, prev_yaw,
                                  accel=float(accel[0]), speed=speed, yaw_rate=float(-gyro[2]),
-                                 steer=steer_feedback(-self.last_steer),  # CARLA's steer is > 0 right
-                                 location="carla", jpegs=jpegs, cams=self.calibrations, his=his, command=command)
+                                 steer=steer_feedback(self.last_steer), location="carla", jpegs=jpegs, cams=self.calibrations, his=his, command=command)
             plan = plan_from_infos(self.model, self.cfg, self.queue.add(self.step, info))
         steer, throttle, brake, meta = self.pid.control(plan, speed, target)
         self.last_steer = steer

@@ -152,10 +152,10 @@ def _can_and_lcf(cur: Frame, prev: Frame | None, timestamp: int) -> tuple[np.nda
     acc = F[:3, :3] @ np.asarray(a.get("acceleration", [0.0, 0.0, 0.0]), np.float64)[:3]  # world -> global
     w = float(np.asarray(a.get("angular_velocity", [0.0, 0.0, 0.0]), np.float64)[2])
     yaw_rate = -math.radians(w)  # CARLA: deg/s, > 0 clockwise; global: rad/s, > 0 counter-clockwise
-    steer = steer_feedback(-float(a.get("steer") or 0.0))  # CARLA's steer is > 0 right; as the agent reports it
+    steer = steer_feedback(float(a.get("steer") or 0.0))  # as the agent reports it
     return ego_status(cur.ego2global[:2, 3], cur.yaw, None if prev is None else prev.ego2global[:2, 3],
-                      None if prev is None else prev.yaw, float(acc @ cur.ego2global[:3, 0]), float(a.get("speed") or 0.0),
-                      yaw_rate, steer, "carla", timestamp)
+                      None if prev is None else prev.yaw, float(acc @ cur.ego2global[:3, 0]),
+                      float(a.get("speed") or 0.0), yaw_rate, steer, "carla", timestamp)
 
 
 def clip_infos(clip: Path, command_rule: str = "roadoption") -> list[dict]:

@@ -45,7 +45,7 @@ class InfoError(InputError):
 
 
 # --------------------------------------------------------------------------------------------- frames
-def pose_matrix(rotation, translation) -> np.ndarray:
+def rigid_transform(rotation, translation) -> np.ndarray:
     """[4, 4] from a quaternion (w, x, y, z) and a translation."""
     T = np.eye(4)
     T[:3, :3] = Quaternion(rotation).rotation_matrix
@@ -55,8 +55,8 @@ def pose_matrix(rotation, translation) -> np.ndarray:
 
 def sensor_to_lidar(cam_cs: dict, cam_pose: dict, lidar_cs: dict, lidar_pose: dict) -> np.ndarray:
     """[4, 4] camera -> current lidar, through the two ego poses (camera time, lidar time)."""
-    cam_to_global = pose_matrix(cam_pose["rotation"], cam_pose["translation"]) @ pose_matrix(cam_cs["rotation"], cam_cs["translation"])
-    lidar_to_global = pose_matrix(lidar_pose["rotation"], lidar_pose["translation"]) @ pose_matrix(lidar_cs["rotation"], lidar_cs["translation"])
+    cam_to_global = rigid_transform(cam_pose["rotation"], cam_pose["translation"]) @ rigid_transform(cam_cs["rotation"], cam_cs["translation"])
+    lidar_to_global = rigid_transform(lidar_pose["rotation"], lidar_pose["translation"]) @ rigid_transform(lidar_cs["rotation"], lidar_cs["translation"])
     return np.linalg.inv(lidar_to_global) @ cam_to_global
 
 
@@ -67,13 +67,13 @@ def _lidar_pose(nusc, sample: dict) -> tuple[dict, dict]:
 
 def lidar_to_global(nusc, sample: dict) -> np.ndarray:
     cs, pose = _lidar_pose(nusc, sample)
-    return pose_matrix(pose["rotation"], pose["translation"]) @ pose_matrix(cs["rotation"], cs["translation"])
+    return rigid_transform(pose["rotation"], pose["translation"]) @ rigid_transform(cs["rotation"], cs["translation"])
 
 
 def info_lidar_to_global(info: dict) -> np.ndarray:
     """[4, 4] LiDAR -> global of a planning info (its lidar2ego and ego2global fields)."""
-    return (pose_matrix(info["ego2global_rotation"], info["ego2global_translation"])
-            @ pose_matrix(info["lidar2ego_rotation"], info["lidar2ego_translation"]))
+    return (rigid_transform(info["ego2global_rotation"], info["ego2global_translation"])
+            @ rigid_transform(info["lidar2ego_rotation"], info["lidar2ego_translation"]))
 
 
 def _walk(nusc, sample: dict, key: str, n: int) -> list[dict | None]:
@@ -158,10 +158,12 @@ def pose_message(xy: np.ndarray, yaw: float, accel: float, speed: float, yaw_rat
 STEER_RATIO = 15.0  # steering-wheel angle / front-wheel angle
 
 
-def steer_feedback(front_wheel_angle: float) -> float:
-    """The ``steeranglefeedback`` value of a front-wheel angle [rad], both > 0 turning **left**: the
-    steering-wheel angle, as the devkit's CAN bus README defines it ("positive values indicate left turns")."""
-    return float(front_wheel_angle * STEER_RATIO)
+def steer_feedback(steer_right: float) -> float:
+    """The ``steeranglefeedback`` value, the steering-wheel angle > 0 turning **left** as the devkit's CAN bus
+    README defines it ("positive values indicate left turns"), of a steering input > 0 turning right: the
+    synthetic world's front-wheel angle [rad], or CARLA's steer (which the Bench2Drive agent and reader take
+    as that angle)."""
+    return -float(steer_right) * STEER_RATIO
 
 
 def can_bus_from_messages(chosen: dict, nxt: dict) -> np.ndarray:

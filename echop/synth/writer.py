@@ -228,8 +228,7 @@ def _write_can_bus(root: Path, scene_name: str, log: SceneLog, ego_pose, us, key
         _, _, v = log.ego_at(t)
         yaw_rate = -(log.ego_heading[i + 1] - log.ego_heading[i]) / log.dt  # global (counter-clockwise)
         pose.append(pose_message(xy, yaw, float(log.ego_accel[i]), float(v), float(yaw_rate), us(t)))
-    # the world's front-wheel angle is > 0 to the right, the CAN bus's steering > 0 to the left
-    steer = [{"utime": us(t), "value": steer_feedback(-log.ego_steer[min(int(round(t / log.dt)), log.num_steps - 1)])}
+    steer = [{"utime": us(t), "value": steer_feedback(log.ego_steer[min(int(round(t / log.dt)), log.num_steps - 1)])}
              for t in np.arange(t_start, t_end + 1e-9, 0.01)]
     route = tile.to_global(log.ego_pos[:: max(1, int(round(5.0 / max(log.ego_speed.mean() * log.dt, 0.1))))]).round(3).tolist()
     meta = {"pose": {"message_count": len(pose), "message_freq": 50.0},
