@@ -57,6 +57,12 @@ RUNGS: dict[str, tuple[str, str | None, list[str], bool]] = {
            False),
     "2h": ("rung 2f on 30 scenes (24 for training), 2880 steps", "2f", ["optim.epochs=3", "trunk_cache=4096"], True),
     "2i": ("rung 2h with ego dropout 0.3", "2h", ["model.ego_dropout=0.3"], True),
+    "3m": ("rung 3 with the map's drivable area as a BEV target (weight 1)", "3", ["model.loss.drivable=1.0"], False),
+    "3ms": ("the same for SSR", "3m", SSR, False),
+    "3mr": ("rung 3m with the turning samples repeated (1x straight, 3x left, 5x right per epoch; 3 epochs, 2040 "
+            "steps)", "3m", ["command_repeat=true", "optim.epochs=3"], False),
+    "3mc": ("rung 3m with ego dropout 0.5", "3m", ["model.ego_dropout=0.5"], False),
+    "3m30": ("rung 3m on 30 scenes (24 for training), 2880 steps", "3m", ["optim.epochs=3", "trunk_cache=4096"], True),
 }
 
 

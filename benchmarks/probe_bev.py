@@ -17,8 +17,9 @@ fitted on the training keyframes and scored on the val keyframes. Three referenc
   ground-appearance loss's target, ``model/ground_appearance.py``), without any model, alone and with the
   cell's position: how much of the road the images hold at the cells.
 
-Scores: balanced accuracy (the mean of the road and off-road recalls) and the road IoU. No map label reaches
-training: the map is read here only, as the measurement.
+Scores: balanced accuracy (the mean of the road and off-road recalls) and the road IoU. The targets are those of
+the optional drivable-area loss (``echop/data/drivable.py``); unless a checkpoint was trained with that loss
+(``model.loss.drivable``), no map label reached its training and the map is read here only, as the measurement.
 """
 
 from __future__ import annotations
@@ -30,26 +31,14 @@ import torch
 
 from echop.checkpoint import load_model
 from echop.data.dataset import PlanningDataset, collate
-from echop.data.infos import info_lidar_to_global, load_infos
+from echop.data.drivable import DrivableArea
+from echop.data.infos import load_infos
 from echop.evaluate import donor_permutation
 
 
 def drivable_targets(infos: list[dict], dataroot: str, cells_xy: np.ndarray) -> np.ndarray:
     """[N, HW] bool: is each cell centre ``cells_xy`` [HW, 2] (LiDAR frame) on the drivable area?"""
-    import shapely
-    from nuscenes.map_expansion.map_api import NuScenesMap
-
-    areas = {}
-    out = np.zeros((len(infos), len(cells_xy)), bool)
-    for n, info in enumerate(infos):
-        loc = info["map_location"]
-        if loc not in areas:
-            m = NuScenesMap(dataroot, loc)
-            areas[loc] = shapely.union_all([m.extract_polygon(t) for rec in m.drivable_area for t in rec["polygon_tokens"]])
-        M = info_lidar_to_global(info)
-        g = cells_xy @ M[:2, :2].T + M[:2, 3]
-        out[n] = shapely.contains_xy(areas[loc], g[:, 0], g[:, 1])
-    return out
+    return np.stack([DrivableArea(dataroot, cells_xy)(info) for info in infos])
 
 
 def bevs(model, infos: list[dict], cfg, donors: np.ndarray | None = None) -> np.ndarray:

@@ -332,7 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("drive", help="closed loop on the synthetic world's simulator: Bench2Drive's PID, route planner "
                                      "and metrics (DS, SR, efficiency, comfort, abilities)")
-    p.add_argument("--routes", default="v1", help="route set: v1 (48 routes), dev (8), demo (4), or a .json file")
+    p.add_argument("--routes", default="v2", help="route set: v2 (48 routes; the default), v1 (v2 before three routes were replaced), dev (8), demo (4), or a .json file")
     p.add_argument("--checkpoint", action="append", help="NAME=PATH of a checkpoint (or .safetensors) to drive; repeatable")
     p.add_argument("--references", default="expert,constant velocity",
                    help="comma-separated reference policies: expert, constant velocity ('' for none)")

@@ -48,6 +48,7 @@ class TrainConfig:
     amp: str = "bf16"  # "bf16", "fp16" or "none"; autocast is used on GPU only
     max_steps: int = 0  # stop after this many optimizer steps (0: train all epochs)
     subset: int = 0  # train on this many scored samples spread evenly over train_infos (0: all); overfitting checks
+    command_repeat: bool = False  # repeat the turning samples in each epoch (dataset.repeat_by_command); False = SSR
     save_every: int = 0  # also checkpoint every N steps (0: at epoch ends only)
     keep_last: int = 3
     max_nonfinite: int = 5  # consecutive non-finite losses before training stops
@@ -227,6 +228,7 @@ def _rules(c: TrainConfig):
         ("model.loss.futbev", m.loss.futbev >= 0, "a number >= 0"),
         ("model.loss.curbev", m.loss.curbev >= 0, "a number >= 0"),
         ("model.loss.appearance", m.loss.appearance >= 0, "a number >= 0"),
+        ("model.loss.drivable", m.loss.drivable >= 0, "a number >= 0"),
         ("model.backbone.depth", b.depth in (18, 34, 50, 101), "18, 34, 50 or 101"),
         ("model.backbone.out_channels", b.out_channels == m.dim, f"equal to model.dim ({m.dim})"),
         ("model.backbone.frozen_stages", 0 <= b.frozen_stages <= 4, "an integer in 0..4"),

@@ -25,7 +25,8 @@ from . import __version__
 from .checkpoint import CheckpointError, build_model, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from .config import TrainConfig, from_dict
 from .errors import EchopError
-from .data.dataset import PlanningDataset, SkippedSamples, collate, subset_indices
+from .data.dataset import PlanningDataset, SkippedSamples, collate, repeat_by_command, subset_indices
+from .data.drivable import DrivableArea
 from .data.infos import load_infos
 from .model.echop import EchoP
 
@@ -73,13 +74,14 @@ def set_training_stats(model: EchoP, dataset: PlanningDataset) -> None:
     queue makes it)."""
     from .model.planner import offset_stats
 
-    infos = [dataset.infos[i] for i in dataset.indices]
+    indices = list(dict.fromkeys(dataset.indices))  # each sample once (``command_repeat`` repeats some)
+    infos = [dataset.infos[i] for i in indices]
     if model.cfg.traj_norm:
         model.decoder.set_offset_stats(*offset_stats([i["gt_ego_fut_trajs"] for i in infos], [i["gt_ego_fut_masks"] for i in infos],
                                                      [int(np.argmax(i["gt_ego_fut_cmd"])) for i in infos]))
     if model.cfg.can_bus_norm:
         rng = np.random.default_rng(0)
-        cans = torch.tensor(np.stack([dataset.queue_can_bus(dataset.queue_indices(i, rng))[-1] for i in dataset.indices]))
+        cans = torch.tensor(np.stack([dataset.queue_can_bus(dataset.queue_indices(i, rng))[-1] for i in indices]))
         model.encoder.set_can_bus_stats(cans.mean(0).float(), cans.std(0).clamp(min=MIN_CAN_BUS_STD).float())
 
 
@@ -114,9 +116,14 @@ def train(cfg: TrainConfig, resume: str | None = None, log=print) -> dict:
             raise CheckpointError(f"checkpoint {resume} was trained with another model config; "
                                   f"resume with the config saved inside it (see {Path(resume).parent.parent}/config.json)")
     random.seed(cfg.seed), np.random.seed(cfg.seed), torch.manual_seed(cfg.seed)
-    infos, _ = load_infos(cfg.train_infos)
-    dataset = PlanningDataset(infos, cfg.data, train=True, seed=cfg.seed, indices=subset_indices(infos, cfg.subset))
+    infos, meta = load_infos(cfg.train_infos)
     model = build_model(cfg).to(device)
+    drivable = (DrivableArea(meta.get("dataroot"), model.encoder.cell_centres().numpy())
+                if isinstance(model, EchoP) and cfg.model.loss.drivable > 0 else None)
+    indices = subset_indices(infos, cfg.subset)
+    if cfg.command_repeat:
+        indices = repeat_by_command(infos, indices)
+    dataset = PlanningDataset(infos, cfg.data, train=True, seed=cfg.seed, indices=indices, drivable=drivable)
     if isinstance(model, EchoP):  # normalising statistics of a fresh run (a resumed one loads them with the weights)
         set_training_stats(model, dataset)
         model.backbone.cache_trunk(cfg.trunk_cache)

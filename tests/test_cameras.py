@@ -1,5 +1,6 @@
 """The camera pathway's options (docs/cameras.md): finer backbone stages, the frozen-trunk and decoded-image
-caches, the ego status in the head and its dropout, the label-free ground-appearance loss."""
+caches, the ego status in the head and its dropout, the label-free ground-appearance loss, the map's drivable area
+as a BEV target."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ import pytest
 import torch
 
 from echop.data.dataset import PlanningDataset
+from echop.data.drivable import DrivableArea
+from echop.data.infos import info_lidar_to_global
 from echop.model.backbone import Backbone, BackboneConfig
 from echop.model.bev_encoder import EGO_MOTION
 from echop.model.echop import EGO_STATUS_DIM, EchoP, tiny
@@ -148,6 +151,90 @@ def test_the_appearance_loss_enters_the_total_with_its_weight():
     torch.testing.assert_close(losses["total"], w.traj * losses["traj"] + w.futbev * losses["futbev"]
                                + w.curbev * losses["curbev"] + 2.0 * losses["appearance"])
     assert "appearance" in EchoP.TRAINING_ONLY and EchoP(tiny()).appearance is None
+
+
+def test_the_drivable_target_is_the_maps_drivable_area_under_each_cell(tiny_dataset, infos):
+    """Each cell's target is what the devkit's own point query (``layers_on_point``) says of its centre in the
+    global frame; the ego stands on the road; only training samples carry the target."""
+    from nuscenes.map_expansion.map_api import NuScenesMap
+
+    root, _ = tiny_dataset
+    train, _, _ = infos
+    cells = EchoP(tiny()).encoder.cell_centres().numpy().astype("float64")  # [HW, 2] lidar
+    cells[0] = (0.3, 0.2)  # beside the LiDAR, over the ego: on the road in every frame
+    area = DrivableArea(str(root), cells)
+    maps, checked = {}, 0
+    for info in train[::7]:
+        target = area(info)
+        assert target.shape == (len(cells),) and target[0]
+        m = maps.setdefault(info["map_location"], NuScenesMap(str(root), info["map_location"]))
+        M = info_lidar_to_global(info)
+        for k in range(0, len(cells), 9):
+            x, y = cells[k] @ M[:2, :2].T + M[:2, 3]
+            assert target[k] == bool(m.layers_on_point(x, y, ["drivable_area"])["drivable_area"]), (info["token"], k)
+            checked += 1
+        assert 0 < target.sum() < len(cells)  # road and off-road in view
+    assert checked > 100
+    sample = PlanningDataset(train, tiny_data(), train=True, drivable=area)[3]
+    torch.testing.assert_close(sample["drivable"], torch.from_numpy(area(train[3])).float())
+    assert "drivable" not in PlanningDataset(train, tiny_data(), train=False, drivable=area)[3]
+
+
+def tiny_data():
+    from echop.config import load
+
+    return load("tiny", None, []).data
+
+
+def test_the_drivable_loss_enters_the_total_with_its_weight_and_shapes_the_bev():
+    torch.manual_seed(0)
+    model = EchoP(replace(tiny(), loss=replace(tiny().loss, drivable=2.0))).train()
+    batch = make_batch(model.cfg)
+    batch["drivable"] = (torch.rand(2, model.cfg.bev_h * model.cfg.bev_w) < 0.4).float()
+    losses = model(batch)["losses"]
+    w = model.cfg.loss
+    torch.testing.assert_close(losses["total"], w.traj * losses["traj"] + w.futbev * losses["futbev"]
+                               + w.curbev * losses["curbev"] + 2.0 * losses["drivable"])
+    losses["drivable"].backward()
+    assert model.encoder.cams_embeds.grad.abs().sum() > 0  # the target reaches the camera pathway
+    assert "drivable" in EchoP.TRAINING_ONLY and EchoP(tiny()).drivable is None
+
+
+def test_command_repeat_shows_each_turn_by_the_square_root_of_its_rarity():
+    from echop.config import load
+    from echop.data.dataset import repeat_by_command
+
+    def info(c):
+        return {"gt_ego_fut_cmd": [float(k == c) for k in range(3)]}
+
+    infos = [info(2)] * 100 + [info(1)] * 10 + [info(0)] * 4  # 100 straight, 10 left, 4 right
+    out = repeat_by_command(infos, list(range(len(infos))))
+    assert [out.count(i) for i in (0, 100, 110)] == [1, 4, 5]  # ceil(sqrt(100/100)), ceil(sqrt(10)), ceil(sqrt(25))
+    assert sorted(set(out)) == list(range(len(infos))) and len(out) == 100 + 40 + 20
+    assert load("tiny", None, ["command_repeat=true"]).command_repeat and not load("paper", None, []).command_repeat
+
+
+@pytest.mark.parametrize("repeat", [False, True])
+def test_training_samples_the_repeated_turns_only_when_asked(infos, monkeypatch, tmp_path, repeat):
+    import echop.train
+    from echop.config import load
+    from echop.data.dataset import repeat_by_command
+
+    class Built(Exception):
+        pass
+
+    def dataset(infos, cfg, train, seed, indices, drivable):
+        raise Built(indices)
+
+    _, _, paths = infos
+    monkeypatch.setattr(echop.train, "PlanningDataset", dataset)
+    cfg = load("tiny", None, [f"train_infos={paths['train']}", f"run_dir={tmp_path}", f"command_repeat={str(repeat).lower()}"])
+    with pytest.raises(Built) as built:
+        echop.train.train(cfg, log=lambda *_: None)
+    train_infos = infos[0]
+    everything = list(range(len(train_infos)))
+    assert built.value.args[0] == (repeat_by_command(train_infos, everything) if repeat else everything)
+    assert (len(built.value.args[0]) > len(everything)) == repeat  # the tiny split has turns to repeat
 
 
 def test_the_ladder_leads_from_the_old_preset_to_the_demo():

@@ -13,7 +13,8 @@ import torch
 from echop.closed_loop import agents
 from echop.closed_loop.agents import ConstantVelocityPolicy, ExpertPolicy, ModelPolicy
 from echop.closed_loop.drive import DriveConfig, drive, run_route
-from echop.closed_loop.routes import FAMILIES, SEED_BASE, Route, RouteSetError, load_route_set
+from echop.closed_loop.metrics import succeeded
+from echop.closed_loop.routes import FAMILIES, SEED_BASE, V2_REPLACED, Route, RouteSetError, digest, load_route_set
 from echop.closed_loop.sim import Episode
 from echop.data.dataset import lidar2img
 from echop.errors import InputError
@@ -27,12 +28,20 @@ def _same(a: dict, b: dict) -> bool:
 
 
 def test_route_sets_are_versioned_disjoint_from_training_seeds_and_validated(tmp_path):
-    name, routes = load_route_set("v1")
-    assert name == "v1" and len(routes) == 48 and len({r.route_id for r in routes}) == 48
-    assert all(sum(r.family == f for r in routes) >= 10 for f in FAMILIES)
-    assert min(r.seed for r in routes) >= SEED_BASE > (1 << 30) * 1000 + 8  # echop synth's largest scene seed
-    assert sum(r.event == "lead_hard_brake" for r in routes) == 6
-    assert [r.route_id for r in load_route_set("dev")[1]] == [r.route_id for r in routes if r.route_id[-2:] in ("00", "01")]
+    for version in ("v1", "v2"):
+        name, routes = load_route_set(version)
+        assert name == version and len(routes) == 48 and len({r.route_id for r in routes}) == 48
+        assert all(sum(r.family == f for r in routes) == 12 for f in FAMILIES)
+        assert min(r.seed for r in routes) >= SEED_BASE > (1 << 30) * 1000 + 8  # echop synth's largest scene seed
+        assert sum(r.event == "lead_hard_brake" for r in routes) == 6
+    v1, v2 = load_route_set("v1")[1], load_route_set("v2")[1]
+    changed = {a.route_id: b.route_id for a, b in zip(v1, v2) if a != b}
+    assert changed == V2_REPLACED and not {r.seed for r in v1} & {load_route_set("v2")[1][i].seed for i in range(48)
+                                                                   if v1[i].route_id in V2_REPLACED}
+    assert DriveConfig().routes == "v2" and digest(v1) != digest(v2)
+    dev = [r.route_id for r in load_route_set("dev")[1]]
+    assert dev == [r.route_id for r in v2 if [q.family for q in v2].index(r.family) + 2 > v2.index(r)]
+    assert "merge-12" in dev and "merge-00" not in dev
     with pytest.raises(RouteSetError, match="unknown route set 'v9'"):
         load_route_set("v9")
     bad = tmp_path / "routes.json"
@@ -42,6 +51,15 @@ def test_route_sets_are_versioned_disjoint_from_training_seeds_and_validated(tmp
     bad.write_text(json.dumps([{"route_id": "a", "family": "merge", "seed": 1, "speed": 3}]))
     with pytest.raises(RouteSetError, match="unknown field"):
         load_route_set(str(bad))
+
+
+def test_the_expert_succeeds_on_v2s_replacement_routes():
+    """Each route that v2 put in place of a v1 route the expert failed; the whole set: ``echop drive --routes v2
+    --references expert`` (docs/closed_loop.md)."""
+    cfg = DriveConfig(render_size=SMALL)
+    for route in (r for r in load_route_set("v2")[1] if r.route_id in V2_REPLACED.values()):
+        rec, _, _ = run_route(ExpertPolicy(), route, cfg)
+        assert succeeded(rec), (route.route_id, rec["status"], {k: v for k, v in rec["infractions"].items() if v})
 
 
 def test_the_expert_completes_a_route_and_the_run_is_deterministic():

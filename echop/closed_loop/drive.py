@@ -33,7 +33,7 @@ from .video import frame, save_gif
 
 @dataclass
 class DriveConfig:
-    routes: str = "v1"
+    routes: str = "v2"
     out: str = "runs/drive"
     checkpoints: dict[str, str] = field(default_factory=dict)  # planner name -> checkpoint or .safetensors
     references: tuple[str, ...] = ("expert", "constant velocity")

@@ -5,9 +5,15 @@ makes it a closed-loop test: a length along the expert's route, a time limit, an
 and the Bench2Drive abilities it exercises. Seeds start at ``SEED_BASE``, above every seed ``echop synth``
 can use (scene seeds are below 2^30 x 1000 + 8), so no route is a training scene.
 
-* ``v1``: 48 routes, 12 per family; half of the highway routes have a lead vehicle that brakes hard.
-* ``dev``: the first 2 routes of each family of ``v1`` (8 routes).
-* ``demo``: the first route of each family of ``v1`` (4 routes).
+* ``v2`` (the default): ``v1`` with the three routes on which the privileged expert fails replaced (``V2_REPLACED``),
+  each by a new seed of its family and traffic on which the expert completes without an infraction: the expert
+  succeeds on all 48 (``tests/test_closed_loop_drive.py`` drives the replacements, ``echop drive --routes v2
+  --references expert`` all of them).
+* ``v1``: 48 routes, 12 per family; half of the highway routes have a lead vehicle that brakes hard. The expert
+  fails 3: highway-env's traffic jams the junction for good in ``intersection-03`` and ``intersection-06`` (the
+  expert is blocked), and an NPC from the on-ramp drives into the ego in ``merge-00``.
+* ``dev``: the first 2 routes of each family of ``v2`` (8 routes).
+* ``demo``: the first route of each family of ``v2`` (4 routes).
 
 A JSON file with a list of route objects (the fields of ``Route``) is a route set too.
 """
@@ -22,7 +28,7 @@ from pathlib import Path
 from ..errors import InputError
 from ..synth.scenarios import FAMILIES
 
-VERSION = "v1"
+VERSION = "v2"  # the default route set
 SEED_BASE = 10**13  # > any echop synth scene seed (< 2^30 * 1000 + MAX_ATTEMPTS)
 PER_FAMILY = 12
 MAX_LENGTH = {"intersection": 130.0, "roundabout": 160.0, "highway": 160.0, "merge": 160.0}  # [m]
@@ -62,21 +68,37 @@ class Route:
         return out
 
 
+def _route(family: str, k: int) -> Route:
+    """Route k of a family: its seed, the traffic of its parity and, on odd highway routes, the hard-braking lead."""
+    event = "lead_hard_brake" if family == "highway" and k % 2 == 1 else "none"
+    return Route(f"{family}-{k:02d}", family, SEED_BASE + 1000 * FAMILIES.index(family) + k, traffic=TRAFFIC[family][k % 2],
+                 max_length=MAX_LENGTH[family], event=event)
+
+
 def _v1() -> list[Route]:
-    routes = []
-    for f, family in enumerate(FAMILIES):
-        for k in range(PER_FAMILY):
-            event = "lead_hard_brake" if family == "highway" and k % 2 == 1 else "none"
-            routes.append(Route(f"{family}-{k:02d}", family, SEED_BASE + 1000 * f + k, traffic=TRAFFIC[family][k % 2],
-                                max_length=MAX_LENGTH[family], event=event))
-    return routes
+    return [_route(family, k) for family in FAMILIES for k in range(PER_FAMILY)]
+
+
+# v1 route -> its v2 replacement: the next unused route number of the same family and traffic (parity) on which the
+# expert succeeds (intersection-12 and -13, merge-12: each the first one tried)
+V2_REPLACED = {"intersection-03": "intersection-13", "intersection-06": "intersection-12", "merge-00": "merge-12"}
+
+
+def _v2() -> list[Route]:
+    def replaced(r: Route) -> Route:
+        new = V2_REPLACED.get(r.route_id)
+        return r if new is None else _route(r.family, int(new.rsplit("-", 1)[1]))
+
+    return [replaced(r) for r in _v1()]
 
 
 def _first(n: int) -> list[Route]:
-    return [r for r in _v1() if int(r.route_id.rsplit("-", 1)[1]) < n]
+    """The first n routes of each family of the default set."""
+    routes = BUILTIN[VERSION]()
+    return [r for r in routes if [q for q in routes if q.family == r.family].index(r) < n]
 
 
-BUILTIN = {"v1": _v1, "dev": lambda: _first(2), "demo": lambda: _first(1)}
+BUILTIN = {"v2": _v2, "v1": _v1, "dev": lambda: _first(2), "demo": lambda: _first(1)}
 
 
 def validate_route(r: dict, where: str) -> Route:

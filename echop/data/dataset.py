@@ -22,6 +22,8 @@ key                    shape                   meaning
 ``ego_his_trajs``      [2, 2]
 ``ego_lcf_feat``       [9]
 ``lidar_height``       []                      the LiDAR's height above the ground (``lidar2ego`` z); training only
+``drivable``           [HW] float              1 where the BEV cell's centre lies on the map's drivable area; training
+                                               only, with a ``DrivableArea`` (``model.loss.drivable``)
 =====================  ======================  =====================================================
 
 Queue (spec section 4.3): history candidates are the 3 previous keyframes; in training one is dropped
@@ -46,6 +48,7 @@ from pyquaternion import Quaternion
 from torch.utils.data import Dataset
 
 from ..errors import EchopError
+from .drivable import DrivableArea
 from .infos import CAMERAS
 
 IMAGENET_MEAN = (123.675, 116.28, 103.53)  # RGB
@@ -70,6 +73,7 @@ class PlanningSample(TypedDict):
     ego_lcf_feat: torch.Tensor  # [9]
     fut_valid_flag: torch.Tensor  # [] bool
     lidar_height: NotRequired[torch.Tensor]  # [] (m); in training only
+    drivable: NotRequired[torch.Tensor]  # [HW]; in training, with a DrivableArea only
     token: str
     scene_token: str
     queue: list[int]  # info indices of the queue frames
@@ -135,9 +139,11 @@ def absolute_can_bus(info: dict) -> np.ndarray:
 class PlanningDataset(Dataset):
     """Planning samples from a list of infos (see ``infos.load_infos``)."""
 
-    def __init__(self, infos: list[dict], cfg: DataConfig, train: bool, seed: int = 0, indices: list[int] | None = None):
+    def __init__(self, infos: list[dict], cfg: DataConfig, train: bool, seed: int = 0, indices: list[int] | None = None,
+                 drivable: DrivableArea | None = None):
         """``indices``: the infos that are samples (default all); the others still serve as their history
-        and future frames."""
+        and future frames. ``drivable``: in training, each sample also holds its BEV cells' drivable-area target."""
+        self.drivable = drivable
         self.infos = infos
         self.indices = list(range(len(infos))) if indices is None else list(indices)
         self.cfg = cfg
@@ -260,6 +266,8 @@ class PlanningDataset(Dataset):
         cans = self.queue_can_bus(queue + [index if j is None else j])  # SSR's queue [h1, h2, current, future]
         cans, f_can = cans[:-1], cans[-1]
         extra = {"lidar_height": torch.tensor(float(info["lidar2ego_translation"][2]))} if self.train else {}
+        if self.train and self.drivable is not None:
+            extra["drivable"] = torch.from_numpy(self.drivable(info)).float()
         return PlanningSample(**extra, **{
             "img": torch.stack(imgs), "lidar2img": torch.stack(l2is),
             "can_bus": torch.from_numpy(cans).float(), "prev_exists": torch.tensor(prev_exists),
@@ -285,6 +293,17 @@ def subset_indices(infos: list[dict], size: int) -> list[int]:
     if size >= len(scored):
         return scored
     return [scored[int(k)] for k in np.linspace(0, len(scored) - 1, size).round()]
+
+
+def repeat_by_command(infos: list[dict], indices: list[int]) -> list[int]:
+    """Repeat-factor sampling by command (LVIS's rule, with the command as the class): each sample of ``indices``
+    appears ceil(sqrt(n_max / n_c)) times, n_c being the count of its command and n_max that of the most frequent
+    one. On the demo's training split (405 straight, 50 left, 25 right) that is 1, 3 and 5 times: an epoch shows the
+    turns about 3 to 5 times as often. ``TrainConfig.command_repeat``; a departure from SSR's uniform sampling."""
+    cmd = [int(np.argmax(infos[i]["gt_ego_fut_cmd"])) for i in indices]
+    counts = np.bincount(cmd, minlength=3)
+    repeat = np.ceil(np.sqrt(counts.max() / np.maximum(counts, 1))).astype(int)
+    return [i for i, c in zip(indices, cmd) for _ in range(repeat[c])]
 
 
 def collate(batch: list[dict]) -> dict:

@@ -16,6 +16,7 @@ from torch.nn import functional as F
 from ..data.infos import PC_RANGE
 from .backbone import Backbone, BackboneConfig
 from .bev_encoder import BEVEncoder
+from .drivable_head import DrivableHead
 from .ground_appearance import GroundAppearance
 from .planner import WaypointDecoder, WaypointQueries, select_command, trajectory_loss
 from .scene_tokens import SceneEncoder
@@ -31,6 +32,7 @@ class LossWeights:
     futbev: float = 0.5
     curbev: float = 0.1
     appearance: float = 0.0  # the BEV reconstructs the cameras' ground colour (ground_appearance.py); 0 = as released
+    drivable: float = 0.0  # the BEV segments the map's drivable area (drivable_head.py); 0 = as released
 
 
 @dataclass(frozen=True)
@@ -123,9 +125,10 @@ class EchoP(nn.Module):
         self.echo_world = None if cfg.echo_shared_world_model else WorldModel(
             cfg.dim, cfg.heads, cfg.ffn, cfg.num_tokens, cfg.steps, cfg.world_model_layers)
         self.appearance = GroundAppearance(cfg.dim) if cfg.loss.appearance > 0 else None
+        self.drivable = DrivableHead(cfg.dim) if cfg.loss.drivable > 0 else None
         self.register_buffer("reverse", torch.tensor(REVERSED_COMMAND), persistent=False)
 
-    TRAINING_ONLY = ("world", "echo_waypoints", "echo_world", "appearance")
+    TRAINING_ONLY = ("world", "echo_waypoints", "echo_world", "appearance", "drivable")
 
     # ------------------------------------------------------------------------------------------ stages
     def bev(self, img: torch.Tensor, lidar2img: torch.Tensor, can_bus: torch.Tensor,
@@ -217,9 +220,12 @@ class EchoP(nn.Module):
         if self.appearance is not None:
             losses["appearance"] = self.appearance(bev, batch["img"][:, -1], batch["lidar2img"][:, -1], self.encoder.cell_centres(),
                                                    batch["lidar_height"], self.cfg.image_size)
+        # Map supervision: the BEV says where the drivable area is (a departure; off as released).
+        if self.drivable is not None:
+            losses["drivable"] = self.drivable(bev, batch["drivable"])
         zero = torch.zeros((), device=bev.device)
         losses["total"] = (w.traj * losses["traj"] + w.futbev * losses["futbev"] + w.curbev * losses.get("curbev", zero)
-                           + w.appearance * losses.get("appearance", zero))
+                           + w.appearance * losses.get("appearance", zero) + w.drivable * losses.get("drivable", zero))
         out["losses"] = losses
         return out
 
