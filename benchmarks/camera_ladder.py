@@ -64,6 +64,7 @@ RUNGS: dict[str, tuple[str, str | None, list[str], bool]] = {
     "3mc": ("rung 3m with ego dropout 0.5", "3m", ["model.ego_dropout=0.5"], False),
     "330": ("rung 3 on 30 scenes (24 for training), 2880 steps", "3", ["optim.epochs=3", "trunk_cache=4096"], True),
     "3m30": ("rung 3m on 30 scenes (24 for training), 2880 steps", "3m", ["optim.epochs=3", "trunk_cache=4096"], True),
+    "3m30c": ("rung 3m30 with ego dropout 0.5", "3m30", ["model.ego_dropout=0.5"], True),
 }
 
 
