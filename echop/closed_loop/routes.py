@@ -11,7 +11,7 @@ can use (scene seeds are below 2^30 x 1000 + 8), so no route is a training scene
   --references expert`` all of them).
 * ``v1``: 48 routes, 12 per family; half of the highway routes have a lead vehicle that brakes hard. The expert
   fails 3: highway-env's traffic jams the junction for good in ``intersection-03`` and ``intersection-06`` (the
-  expert is blocked), and an NPC from the on-ramp drives into the ego in ``merge-00``.
+  expert is blocked), and in ``merge-00`` an NPC in the lane beside the ego changes lanes into it.
 * ``dev``: the first 2 routes of each family of ``v2`` (8 routes).
 * ``demo``: the first route of each family of ``v2`` (4 routes).
 
