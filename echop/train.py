@@ -118,7 +118,7 @@ def train(cfg: TrainConfig, resume: str | None = None, log=print) -> dict:
     random.seed(cfg.seed), np.random.seed(cfg.seed), torch.manual_seed(cfg.seed)
     infos, meta = load_infos(cfg.train_infos)
     model = build_model(cfg).to(device)
-    drivable = (DrivableArea(meta.get("dataroot"), model.encoder.cell_centres().numpy())
+    drivable = (DrivableArea(meta.get("dataroot"), model.encoder.cell_centres().cpu().numpy())
                 if isinstance(model, EchoP) and cfg.model.loss.drivable > 0 else None)
     indices = subset_indices(infos, cfg.subset)
     if cfg.command_repeat:

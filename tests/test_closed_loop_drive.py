@@ -35,13 +35,16 @@ def test_route_sets_are_versioned_disjoint_from_training_seeds_and_validated(tmp
         assert min(r.seed for r in routes) >= SEED_BASE > (1 << 30) * 1000 + 8  # echop synth's largest scene seed
         assert sum(r.event == "lead_hard_brake" for r in routes) == 6
     v1, v2 = load_route_set("v1")[1], load_route_set("v2")[1]
-    changed = {a.route_id: b.route_id for a, b in zip(v1, v2) if a != b}
-    assert changed == V2_REPLACED and not {r.seed for r in v1} & {load_route_set("v2")[1][i].seed for i in range(48)
-                                                                   if v1[i].route_id in V2_REPLACED}
+    replaced = [(a, b) for a, b in zip(v1, v2) if a != b]
+    assert {a.route_id: b.route_id for a, b in replaced} == V2_REPLACED
+    assert all(a.family == b.family and a.traffic == b.traffic for a, b in replaced)
+    assert not {r.seed for r in v1} & {b.seed for _, b in replaced}  # new scenarios, not renamed ones
     assert DriveConfig().routes == "v2" and digest(v1) != digest(v2)
-    dev = [r.route_id for r in load_route_set("dev")[1]]
-    assert dev == [r.route_id for r in v2 if [q.family for q in v2].index(r.family) + 2 > v2.index(r)]
-    assert "merge-12" in dev and "merge-00" not in dev
+    # dev and demo: the first routes of each family of v2, merge-12 in merge-00's place
+    assert [r.route_id for r in load_route_set("dev")[1]] == [
+        "intersection-00", "intersection-01", "roundabout-00", "roundabout-01", "highway-00", "highway-01", "merge-12",
+        "merge-01"]
+    assert [r.route_id for r in load_route_set("demo")[1]] == ["intersection-00", "roundabout-00", "highway-00", "merge-12"]
     with pytest.raises(RouteSetError, match="unknown route set 'v9'"):
         load_route_set("v9")
     bad = tmp_path / "routes.json"

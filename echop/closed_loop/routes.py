@@ -95,7 +95,7 @@ def _v2() -> list[Route]:
 def _first(n: int) -> list[Route]:
     """The first n routes of each family of the default set."""
     routes = BUILTIN[VERSION]()
-    return [r for r in routes if [q for q in routes if q.family == r.family].index(r) < n]
+    return [r for family in FAMILIES for r in [q for q in routes if q.family == family][:n]]
 
 
 BUILTIN = {"v2": _v2, "v1": _v1, "dev": lambda: _first(2), "demo": lambda: _first(1)}
