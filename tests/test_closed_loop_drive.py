@@ -202,6 +202,10 @@ def test_drive_cli_errors(tmp_path):
     assert r.returncode == 2 and str(bad) in r.stderr and "Traceback" not in r.stderr
     r = run("--routes", "demo", "--command", "north", "--out", str(tmp_path / "o"))
     assert r.returncode == 2 and "--command" in r.stderr
+    for workers in ("0", "-1"):
+        r = run("--routes", "demo", "--workers", workers, "--out", str(tmp_path / "o"))
+        assert r.returncode == 2 and "--workers" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "o").exists()
 
 
 def test_control_mapping():

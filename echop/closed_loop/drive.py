@@ -139,6 +139,8 @@ def validate(cfg: DriveConfig):
         raise InputError(f"--plan-every must be at least 1 tick (got {cfg.plan_every})")
     if min(cfg.render_size) < 16:
         raise InputError(f"--render-size must be at least 16x16 (got {cfg.render_size})")
+    if cfg.workers < 1:
+        raise InputError(f"--workers counts processes, at least 1 (got {cfg.workers})")
     name, full = load_route_set(cfg.routes)
     if cfg.max_routes < 0:
         raise InputError(f"--max-routes counts routes (0: all); got {cfg.max_routes}")
