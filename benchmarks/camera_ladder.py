@@ -9,9 +9,10 @@ the demo's preset before issue 26 to today's demo, the others are measurements b
 reused or resumed when run again (``echop.stages``), so an interrupted ladder continues where it stopped.
 Everything runs on one torch thread, as the measurements in docs/cameras.md did: the thread count changes the
 rounding of training's arithmetic, and with it the numbers (rung 2s's SSR scored 1.108 m trained on two
-threads, 1.125 m on one). Writes ``<out>/ladder.json`` and ``<out>/ladder.md``. The 30-scene rungs generate
-their own dataset (``data/demo30``: the demo's generator settings with 30 scenes, whose first 15 are the
-demo's; evaluated on the demo's val split all the same).
+threads, 1.125 m on one). Writes ``<out>/ladder.json`` and ``<out>/ladder.md``. Rungs on other training data
+generate their own dataset (``DATASETS``): ``data/demo30``, the demo's generator settings with 30 scenes,
+whose first 15 are the demo's; ``data/demo_rec`` and ``data/demo30_rec``, the same with recovery data
+(``echop synth --recovery-every 6``), whose val scenes are untouched. All are evaluated on the demo's val split.
 """
 
 from __future__ import annotations
@@ -28,43 +29,54 @@ from echop.stages import VERSION, ensure_dataset, ensure_evaluated, ensure_infos
 OLD_TINY = ["model.backbone.out_stage=4", "trunk_cache=0", "optim.epochs=2", "data.photometric=true", "data.grid_mask=true",
             "data.image_cache=0"]
 SSR = ["model.cfc=false", "model.loss.futbev=1.0"]
-# name -> (what changes, parent rung or None, overrides added to the parent's, 30-scene dataset)
-RUNGS: dict[str, tuple[str, str | None, list[str], bool]] = {
+# the training datasets: DemoConfig fields that differ from the demo's (the val split is always the demo's)
+DATASETS = {"demo": {}, "demo30": {"data": "data/demo30", "scenes": 30},
+            "demo-rec": {"data": "data/demo_rec", "recovery_every": 6.0},
+            "demo30-rec": {"data": "data/demo30_rec", "scenes": 30, "recovery_every": 6.0}}
+# name -> (what changes, parent rung or None, overrides added to the parent's, training dataset)
+RUNGS: dict[str, tuple[str, str | None, list[str], str]] = {
     "0": ("the demo's tiny preset before issue 26: C5 features (4 x 2 per camera), a 16 x 16 BEV, 960 steps", None,
-          OLD_TINY, False),
-    "0s": ("the same for SSR", "0", SSR, False),
-    "1": ("C3 features (stride 8: 16 x 8 per camera)", "0", ["model.backbone.out_stage=2"], False),
+          OLD_TINY, "demo"),
+    "0s": ("the same for SSR", "0", SSR, "demo"),
+    "1": ("C3 features (stride 8: 16 x 8 per camera)", "0", ["model.backbone.out_stage=2"], "demo"),
     "2": ("3x the steps (2880), affordable with frozen-trunk features and decoded images cached, so no image "
           "augmentation (the tiny preset)", "1",
           ["trunk_cache=2048", "data.image_cache=2048", "optim.epochs=6", "data.photometric=false", "data.grid_mask=false"],
-          False),
-    "2s": ("the same for SSR", "2", SSR, False),
+          "demo"),
+    "2s": ("the same for SSR", "2", SSR, "demo"),
     "3": ("rung 2 at the demo's budget, 1920 steps", "2", ["optim.epochs=4"],
-          False),
-    "3s": ("the same for SSR", "3", SSR, False),
-    "2seed1": ("rung 2 with training seed 1", "2", ["seed=1"], False),
-    "2c5": ("rung 2 with C5 features (rung 1 undone)", "2", ["model.backbone.out_stage=4"], False),
-    "2c5s": ("the same for SSR", "2c5", SSR, False),
+          "demo"),
+    "3s": ("the same for SSR", "3", SSR, "demo"),
+    "2seed1": ("rung 2 with training seed 1", "2", ["seed=1"], "demo"),
+    "2c5": ("rung 2 with C5 features (rung 1 undone)", "2", ["model.backbone.out_stage=4"], "demo"),
+    "2c5s": ("the same for SSR", "2c5", SSR, "demo"),
     "2a": ("rung 2 with image augmentation (photometric distortion, GridMask)", "2",
-           ["data.photometric=true", "data.grid_mask=true"], False),
-    "2b": ("rung 2 with a 32 x 32 BEV (0.94 m x 1.9 m cells)", "2", ["model.bev_h=32", "model.bev_w=32"], False),
-    "2b24": ("rung 2 with a 24 x 24 BEV", "2", ["model.bev_h=24", "model.bev_w=24"], False),
-    "2c": ("rung 2 with ego dropout 0.5", "2", ["model.ego_dropout=0.5"], False),
-    "2d": ("rung 2 with the label-free ground-appearance loss (weight 1)", "2", ["model.loss.appearance=1.0"], False),
-    "2e": ("rung 2b with the ground-appearance loss", "2b", ["model.loss.appearance=1.0"], False),
-    "2f": ("rung 2b with the ego status in the head (VAD's ego_lcf_feat option)", "2b", ["model.ego_in_head=true"], False),
+           ["data.photometric=true", "data.grid_mask=true"], "demo"),
+    "2b": ("rung 2 with a 32 x 32 BEV (0.94 m x 1.9 m cells)", "2", ["model.bev_h=32", "model.bev_w=32"], "demo"),
+    "2b24": ("rung 2 with a 24 x 24 BEV", "2", ["model.bev_h=24", "model.bev_w=24"], "demo"),
+    "2c": ("rung 2 with ego dropout 0.5", "2", ["model.ego_dropout=0.5"], "demo"),
+    "2d": ("rung 2 with the label-free ground-appearance loss (weight 1)", "2", ["model.loss.appearance=1.0"], "demo"),
+    "2e": ("rung 2b with the ground-appearance loss", "2b", ["model.loss.appearance=1.0"], "demo"),
+    "2f": ("rung 2b with the ego status in the head (VAD's ego_lcf_feat option)", "2b", ["model.ego_in_head=true"], "demo"),
     "2g": ("rung 2f with ego dropout 0.3 (the head's ego input and the can_bus embedding)", "2f", ["model.ego_dropout=0.3"],
-           False),
-    "2h": ("rung 2f on 30 scenes (24 for training), 2880 steps", "2f", ["optim.epochs=3", "trunk_cache=4096"], True),
-    "2i": ("rung 2h with ego dropout 0.3", "2h", ["model.ego_dropout=0.3"], True),
-    "3m": ("rung 3 with the map's drivable area as a BEV target (weight 1)", "3", ["model.loss.drivable=1.0"], False),
-    "3ms": ("the same for SSR", "3m", SSR, False),
+           "demo"),
+    "2h": ("rung 2f on 30 scenes (24 for training), 2880 steps", "2f", ["optim.epochs=3", "trunk_cache=4096"], "demo30"),
+    "2i": ("rung 2h with ego dropout 0.3", "2h", ["model.ego_dropout=0.3"], "demo30"),
+    "3m": ("rung 3 with the map's drivable area as a BEV target (weight 1)", "3", ["model.loss.drivable=1.0"], "demo"),
+    "3ms": ("the same for SSR", "3m", SSR, "demo"),
     "3mr": ("rung 3m with the turning samples repeated (1x straight, 3x left, 5x right per epoch; 3 epochs, 2040 "
-            "steps)", "3m", ["command_repeat=true", "optim.epochs=3"], False),
-    "3mc": ("rung 3m with ego dropout 0.5", "3m", ["model.ego_dropout=0.5"], False),
-    "330": ("rung 3 on 30 scenes (24 for training), 2880 steps", "3", ["optim.epochs=3", "trunk_cache=4096"], True),
-    "3m30": ("rung 3m on 30 scenes (24 for training), 2880 steps", "3m", ["optim.epochs=3", "trunk_cache=4096"], True),
-    "3m30c": ("rung 3m30 with ego dropout 0.5", "3m30", ["model.ego_dropout=0.5"], True),
+            "steps)", "3m", ["command_repeat=true", "optim.epochs=3"], "demo"),
+    "3mc": ("rung 3m with ego dropout 0.5", "3m", ["model.ego_dropout=0.5"], "demo"),
+    "330": ("rung 3 on 30 scenes (24 for training), 2880 steps", "3", ["optim.epochs=3", "trunk_cache=4096"], "demo30"),
+    "3m30": ("rung 3m on 30 scenes (24 for training), 2880 steps", "3m", ["optim.epochs=3", "trunk_cache=4096"], "demo30"),
+    "3m30c": ("rung 3m30 with ego dropout 0.5", "3m30", ["model.ego_dropout=0.5"], "demo30"),
+    "3v": ("rung 3 with recovery data: a twin of each training scene whose expert is disturbed off the lane centre "
+           "about every 6 s (its disturbed steps masked); 2 epochs of twice the samples, 1920 steps", "3",
+           ["optim.epochs=2", "trunk_cache=4096"], "demo-rec"),
+    "3vs": ("the same for SSR", "3v", SSR, "demo-rec"),
+    "3mv": ("rung 3v with the drivable-area target", "3v", ["model.loss.drivable=1.0"], "demo-rec"),
+    "3m30v": ("rung 3m30 with recovery data (48 training scenes), 3840 steps", "3m30", ["optim.epochs=2"],
+              "demo30-rec"),
 }
 
 
@@ -121,9 +133,7 @@ def main() -> None:
     record = out / "ladder.json"
     results = json.loads(record.read_text()) if record.is_file() else {}
     for name in names:
-        train = paths["train"]
-        if RUNGS[name][3]:
-            train = ensure_infos(ensure_dataset(replace(demo, data="data/demo30", scenes=30).synth()), VERSION)["train"]
+        train = ensure_infos(ensure_dataset(replace(demo, **DATASETS[RUNGS[name][3]]).synth()), VERSION)["train"]
         run = out / f"rung{name}"
         cfg = load("tiny", None, [f"train_infos={train}", f"val_infos={paths['val']}", f"run_dir={run}", f"seed={demo.seed}",
                                   f"save_every={demo.save_every}", "keep_last=1", *overrides(name)])

@@ -23,14 +23,15 @@ def _image_size(text: str) -> tuple[int, int]:
 def _synth(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from .synth.generate import SynthConfig, generate, validate
+    from .synth.generate import SynthConfig, generate, total_scenes, validate
 
     cfg = SynthConfig(out=args.out, scenes=args.scenes, seed=args.seed, keyframes=args.keyframes,
                       width=args.image_size[0], height=args.image_size[1],
                       families=tuple(f.strip() for f in args.families.split(",") if f.strip()),
-                      version=args.version, workers=args.workers, overwrite=args.overwrite, traffic=args.traffic)
+                      version=args.version, workers=args.workers, overwrite=args.overwrite, traffic=args.traffic,
+                      recovery_every=args.recovery_every)
     validate(cfg)  # before the progress bar, so a bad argument prints only its message
-    bar = tqdm(total=cfg.scenes, unit="scene", desc="echop synth")
+    bar = tqdm(total=total_scenes(cfg), unit="scene", desc="echop synth")
     summary = generate(cfg, progress=lambda s: (bar.update(1), bar.set_postfix_str(f"{s['name']} {s['family']}")))
     bar.close()
     n_kf = cfg.scenes * cfg.keyframes
@@ -220,6 +221,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated scenario families")
     p.add_argument("--version", default="v1.0-synth", help="table folder name, v1.0-<name>")
     p.add_argument("--traffic", type=float, default=1.0, help="traffic density multiplier (0.1-5; 1 = the default mix)")
+    p.add_argument("--recovery-every", type=float, default=0.0, metavar="SECONDS",
+                   help="recovery data: add a twin of each training scene whose expert is disturbed off the lane "
+                        "centre about this often (0: none; 3-60 s)")
     p.add_argument("--workers", type=int, default=2, help="worker processes (the output does not depend on it)")
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
     p.set_defaults(func=_synth)

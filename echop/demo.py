@@ -49,6 +49,7 @@ class DemoConfig:
     keyframes: int = 40
     image_size: tuple[int, int] = (640, 360)
     traffic: float = 2.5  # denser than the default mix: 4.3 scored agents per val keyframe instead of 0.6
+    recovery_every: float = 0.0  # [s] recovery-data disturbances in the training scenes (0: none; echop synth)
     epochs: int = 4  # 1920 steps of batch 1 (6, 2880 steps, would exceed make demo's 20 min)
     seed: int = 0
     save_every: int = 50
@@ -62,7 +63,8 @@ class DemoConfig:
         from .synth.generate import SynthConfig
 
         return SynthConfig(out=self.data, scenes=self.scenes, seed=self.synth_seed, keyframes=self.keyframes,
-                           width=self.image_size[0], height=self.image_size[1], version=VERSION, traffic=self.traffic)
+                           width=self.image_size[0], height=self.image_size[1], version=VERSION, traffic=self.traffic,
+                           recovery_every=self.recovery_every)
 
 
 def figure_samples(infos: list[dict]) -> list[int]:

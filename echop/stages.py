@@ -58,7 +58,7 @@ def ensure_dataset(synth, log=print) -> Path:
 
     from tqdm import tqdm
 
-    from .synth.generate import SYNTH_FORMAT, generate
+    from .synth.generate import SYNTH_FORMAT, generate, total_scenes
 
     root = Path(synth.out)
     meta_path = root / "echop_synth.json"
@@ -67,6 +67,7 @@ def ensure_dataset(synth, log=print) -> Path:
         meta = read_json(meta_path) or {}
         saved = meta.get("config", {})
         saved.setdefault("traffic", 1.0)  # datasets from before the traffic setting
+        saved.setdefault("recovery_every", 0.0)  # and before recovery data
         same = all(saved.get(k) == (list(v) if isinstance(v, tuple) else v) for k, v in wanted.items())
         if same and meta.get("format", 1) == SYNTH_FORMAT:
             log(f"[data] reusing {root} ({synth.scenes} scenes, seed {synth.seed}; delete it to regenerate)")
@@ -77,7 +78,7 @@ def ensure_dataset(synth, log=print) -> Path:
                          f"it will not be overwritten: pass another --data folder")
     from dataclasses import replace
 
-    with tqdm(total=synth.scenes, unit="scene", desc="[data] echop synth") as bar:
+    with tqdm(total=total_scenes(synth), unit="scene", desc="[data] echop synth") as bar:
         generate(replace(synth, overwrite=True), progress=lambda s: bar.update(1))
     return root
 

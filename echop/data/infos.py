@@ -86,12 +86,18 @@ def _walk(nusc, sample: dict, key: str, n: int) -> list[dict | None]:
 
 
 # --------------------------------------------------------------------------------------------- ego labels
-def ego_future(nusc, sample: dict, T_global_to_lidar: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``gt_ego_fut_trajs`` [6, 2] (per-step offsets), ``gt_ego_fut_masks`` [6] and ``gt_ego_fut_cmd`` [3]."""
+def ego_future(nusc, sample: dict, T_global_to_lidar: np.ndarray, disturbed: list[tuple[int, int]] = ()
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``gt_ego_fut_trajs`` [6, 2] (per-step offsets), ``gt_ego_fut_masks`` [6] and ``gt_ego_fut_cmd`` [3].
+
+    ``disturbed``: the scene's recovery-data disturbances, (start, end) timestamps [us]. A future step that a
+    disturbance reaches (the sample before its end, the step after its start) is no label: it is masked and
+    treated as VAD treats a step past the scene's end."""
     pos = [np.zeros(2)]
     mask = np.zeros(FUTURE_STEPS, np.float32)
+    t0 = sample["timestamp"]
     for k, s in enumerate(_walk(nusc, sample, "next", FUTURE_STEPS)):
-        if s is None:
+        if s is None or any(t0 < end and s["timestamp"] > start for start, end in disturbed):
             pos.append(pos[-1])
             continue
         pos.append((T_global_to_lidar @ lidar_to_global(nusc, s)[:, 3])[:2])
@@ -348,10 +354,20 @@ def scene_splits(nusc, dataroot: str) -> dict[str, list[str]]:
     return {"train": [n for n in names if n in train], "val": [n for n in names if n not in train]}
 
 
+def scene_disturbances(dataroot: str) -> dict[str, list[tuple[int, int]]]:
+    """Each synthetic scene's recovery-data disturbances as (start, end) timestamps [us]; {} for other data."""
+    meta = Path(dataroot) / "echop_synth.json"
+    if not meta.exists():
+        return {}
+    scenes = json.loads(meta.read_text())["scenes"]
+    return {s["name"]: [(int(d[0]), int(d[1])) for d in s.get("disturbances", [])] for s in scenes}
+
+
 def build_infos(nusc, scene_names: list[str], can=None, with_map: bool = True, progress=None) -> list[dict]:
     """One VAD-style info per keyframe of ``scene_names``, scene by scene, in time order."""
     from nuscenes.map_expansion.map_api import NuScenesMap
 
+    disturbances = scene_disturbances(nusc.dataroot)
     maps: dict[str, object] = {}
     wanted = set(scene_names)
     infos = []
@@ -363,7 +379,8 @@ def build_infos(nusc, scene_names: list[str], can=None, with_map: bool = True, p
             maps[location] = NuScenesMap(nusc.dataroot, location)
         sample, frame_idx = nusc.get("sample", scene["first_sample_token"]), 0
         while sample is not None:
-            infos.append(_info(nusc, can, sample, scene, location, frame_idx, maps.get(location)))
+            infos.append(_info(nusc, can, sample, scene, location, frame_idx, maps.get(location),
+                               disturbances.get(scene["name"], [])))
             if progress is not None:
                 progress()
             sample = nusc.get("sample", sample["next"]) if sample["next"] else None
@@ -387,7 +404,8 @@ def lidar_sweeps(nusc, lidar_sd: dict, lidar_cs: dict, lidar_pose: dict, max_swe
     return sweeps
 
 
-def _info(nusc, can, sample: dict, scene: dict, location: str, frame_idx: int, nusc_map) -> dict:
+def _info(nusc, can, sample: dict, scene: dict, location: str, frame_idx: int, nusc_map,
+          disturbed: list[tuple[int, int]]) -> dict:
     lidar_sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
     lidar_cs, lidar_pose = _lidar_pose(nusc, sample)
     lidar_path = os.path.join(nusc.dataroot, lidar_sd["filename"])
@@ -406,14 +424,14 @@ def _info(nusc, can, sample: dict, scene: dict, location: str, frame_idx: int, n
                      "ego2global_translation": pose["translation"], "ego2global_rotation": pose["rotation"],
                      "timestamp": sd["timestamp"], "sensor2lidar_rotation": s2l[:3, :3], "sensor2lidar_translation": s2l[:3, 3],
                      "cam_intrinsic": np.array(cs["camera_intrinsic"])}
-    fut, fut_mask, cmd = ego_future(nusc, sample, g2l)
+    fut, fut_mask, cmd = ego_future(nusc, sample, g2l, disturbed)
     his = ego_history(nusc, sample, g2l)
     can_vec = can_bus_vector(can, scene["name"], sample["timestamp"])
     info = {
         "lidar_path": lidar_path, "token": sample["token"], "prev": sample["prev"], "next": sample["next"],
         "scene_token": sample["scene_token"], "scene_name": scene["name"], "timestamp": sample["timestamp"],
         "frame_idx": frame_idx, "map_location": location, "can_bus": can_vec,
-        "fut_valid_flag": all(s is not None for s in _walk(nusc, sample, "next", FUTURE_STEPS)),
+        "fut_valid_flag": bool(fut_mask.all()),
         "lidar2ego_translation": lidar_cs["translation"], "lidar2ego_rotation": lidar_cs["rotation"],
         "ego2global_translation": lidar_pose["translation"], "ego2global_rotation": lidar_pose["rotation"],
         "sweeps": lidar_sweeps(nusc, lidar_sd, lidar_cs, lidar_pose), "cams": cams,

@@ -133,6 +133,7 @@ class Expert:
         self.lc_start: tuple[float, float, float] | None = None  # (s0, r0, length) of the lateral blend
         self.last_lane_change = -1e9
         self.accel = 0.0
+        self.offset = 0.0  # [m] lateral reference off the path (a recovery-data disturbance, simulate.py); 0: centred
 
     @property
     def path(self) -> Path:
@@ -173,7 +174,7 @@ class Expert:
                 self.lc_start, self.old_path = None, None
         heading_ref = self.path.heading[i] + np.arctan(slope)
         e_psi = float(wrap(ego.heading - heading_ref))
-        e_r = r - r_ref
+        e_r = r - r_ref - self.offset
         v = max(ego.speed, 0.5)
         delta = np.arctan(ego.LENGTH * self.path.kappa[i]) - 0.8 * e_psi - np.arctan(1.0 * e_r / (v + 2.0))
         return float(np.clip(delta, -0.6, 0.6))

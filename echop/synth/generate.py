@@ -30,7 +30,7 @@ from .. import __version__
 from ..errors import InputError
 from .mapexport import layout, map_records, write_maps
 from .scenarios import FAMILIES, LOCATIONS, build_world
-from .simulate import simulate
+from .simulate import disturbance_schedule, simulate
 from .writer import CHANNELS, SceneJob, SceneRecords, static_tables, write_scene
 
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log", "scene",
@@ -57,8 +57,16 @@ class SynthConfig:
     version: str = "v1.0-synth"
     val_every: int = 5  # every val_every-th scene goes to val
     traffic: float = 1.0  # traffic density multiplier (vehicle counts and spawn rates of every family)
+    # recovery data: each training scene gets a twin (the same world and seed) whose expert is disturbed about
+    # every recovery_every seconds [s]; the twins are extra training scenes (0: none)
+    recovery_every: float = 0.0
     workers: int = 2
     overwrite: bool = False
+
+
+def total_scenes(cfg: SynthConfig) -> int:
+    """The scenes ``cfg`` writes: its ``scenes`` and, with recovery data, a twin of each training scene."""
+    return len(scene_jobs(cfg, ""))
 
 
 def scene_names(n: int) -> list[str]:
@@ -79,6 +87,8 @@ def validate(cfg: SynthConfig) -> Path:
         raise SynthError(f"--keyframes must be at least 2 (got {cfg.keyframes})")
     if not 0.1 <= cfg.traffic <= 5:
         raise SynthError(f"--traffic must be between 0.1 and 5 (got {cfg.traffic})")
+    if cfg.recovery_every != 0 and not 3 <= cfg.recovery_every <= 60:
+        raise SynthError(f"--recovery-every must be 0 (no disturbances) or between 3 and 60 s (got {cfg.recovery_every})")
     if cfg.width < 16 or cfg.height < 16:
         raise SynthError(f"--image-size must be at least 16x16 (got {cfg.width}x{cfg.height})")
     unknown = [f for f in cfg.families if f not in FAMILIES]
@@ -123,7 +133,8 @@ def _run_scene(job: SceneJob) -> SceneRecords:
     for attempt in range(MAX_ATTEMPTS):
         sub_seed = job.seed * 1000 + attempt
         world = build_world(job.family, sub_seed, job.traffic)
-        log = simulate(world, sub_seed, duration)
+        disturbances = disturbance_schedule(np.random.default_rng([sub_seed, 11]), duration, job.recovery_every)
+        log = simulate(world, sub_seed, duration, tuple(disturbances))
         if not log.ego_crashed:
             break
         rejected.append(sub_seed)
@@ -147,10 +158,7 @@ def generate(cfg: SynthConfig, progress=None) -> dict:
         for sub in [cfg.version, "maps", "can_bus", *(f"samples/{ch}" for ch in CHANNELS)]:
             (tmp / sub).mkdir(parents=True, exist_ok=True)
         write_maps(tmp)
-        families = family_plan(cfg)
-        names = scene_names(cfg.scenes)
-        jobs = [SceneJob(i, names[i], families[i], int(np.random.default_rng([cfg.seed, 2, i]).integers(1 << 30)),
-                         str(tmp), cfg.width, cfg.height, cfg.keyframes, cfg.traffic) for i in range(cfg.scenes)]
+        jobs = scene_jobs(cfg, str(tmp))
         tables = {k: list(v) for k, v in static_tables().items()}
         for k in TABLES:
             tables.setdefault(k, [])
@@ -172,7 +180,7 @@ def generate(cfg: SynthConfig, progress=None) -> dict:
         for name in TABLES:
             with open(tmp / cfg.version / f"{name}.json", "w") as f:
                 json.dump(tables[name], f, indent=0, separators=(",", ":"))
-        val = [s["name"] for i, s in enumerate(stats) if _is_val(i, cfg)]
+        val = [s["name"] for i, s in enumerate(stats[: cfg.scenes]) if _is_val(i, cfg)]
         summary = {"generator": "echop.synth", "format": SYNTH_FORMAT, "echop_version": __version__, "config": asdict(cfg) | {"out": None},
                    "version": cfg.version, "locations": dict(LOCATIONS),
                    "split": {"train": [s["name"] for s in stats if s["name"] not in val], "val": val},
@@ -185,6 +193,20 @@ def generate(cfg: SynthConfig, progress=None) -> dict:
         raise
     summary["seconds"] = round(time.time() - t_start, 2)
     return summary
+
+
+def scene_jobs(cfg: SynthConfig, root: str) -> list[SceneJob]:
+    """The ``cfg.scenes`` scenes, then with recovery data a disturbed twin of each training scene: the same
+    family and seed, so the same world until the first disturbance (``SceneJob.twin_of``)."""
+    families = family_plan(cfg)
+    train = [i for i in range(cfg.scenes) if not _is_val(i, cfg)] if cfg.recovery_every > 0 else []
+    names = scene_names(cfg.scenes + len(train))
+    seeds = [int(np.random.default_rng([cfg.seed, 2, i]).integers(1 << 30)) for i in range(cfg.scenes)]
+    jobs = [SceneJob(i, names[i], families[i], seeds[i], root, cfg.width, cfg.height, cfg.keyframes, cfg.traffic)
+            for i in range(cfg.scenes)]
+    return jobs + [SceneJob(cfg.scenes + j, names[cfg.scenes + j], families[i], seeds[i], root, cfg.width, cfg.height,
+                            cfg.keyframes, cfg.traffic, recovery_every=cfg.recovery_every, twin_of=names[i])
+                   for j, i in enumerate(train)]
 
 
 def _is_val(i: int, cfg: SynthConfig) -> bool:

@@ -7,6 +7,12 @@ a crashed highway-env vehicle is frozen forever (zero steer, braking to a stop),
   rejects the attempt and re-simulates the scene with the next sub-seed, so no dataset contains one;
 * crashed NPCs stay, as real wrecks would, for ``WRECK_TIME`` seconds and are then removed, so
   that a frozen wreck does not block a junction for the rest of the scene.
+
+Recovery data (``Disturbance``): for a while the expert tracks a reference moved sideways off its path, so
+the ego drifts off the lane centre; released, it drives back with its own controller. Logged as they
+happen, these scenes show what to do when off the lane, which the expert's centred driving never shows
+(ChauffeurNet's perturbations). What the ego does while disturbed is no label: the writer records each
+disturbance and ``echop prepare`` masks the future steps it reaches (``infos.ego_future``).
 """
 
 from __future__ import annotations
@@ -58,6 +64,7 @@ class SceneLog:
     ego_crashed: bool
     offroad_steps: int  # steps with > 5 % of the ego footprint off the drivable area
     geometry: RoadGeometry
+    disturbances: tuple[Disturbance, ...] = ()
 
     @property
     def num_steps(self) -> int:
@@ -91,6 +98,30 @@ class SceneLog:
         return i, float(np.clip(x - i, 0.0, 1.0))
 
 
+@dataclass(frozen=True)
+class Disturbance:
+    """The expert's lateral reference moved by ``offset`` [m] (sign: the path frame's lateral axis) from
+    ``start`` to ``end`` [s, simulation time]."""
+
+    start: float
+    end: float
+    offset: float
+
+
+def disturbance_schedule(rng: np.random.Generator, duration: float, every: float) -> list[Disturbance]:
+    """Disturbances of 1.5-2.5 s, offsets of 0.8-1.5 m either way, starting about ``every`` seconds apart (0: none)."""
+    out: list[Disturbance] = []
+    if every <= 0:
+        return out
+    t = rng.uniform(0.25, 1.0) * every
+    while t < duration:
+        length = float(rng.uniform(1.5, 2.5))
+        offset = float(rng.choice([-1.0, 1.0]) * rng.uniform(0.8, 1.5))
+        out.append(Disturbance(float(t), float(t) + length, offset))
+        t += length + rng.uniform(0.75, 1.25) * every
+    return out
+
+
 def _lerp(a, b, u):
     return a + (b - a) * u
 
@@ -122,8 +153,8 @@ def clamp_speeds(road) -> None:
         v.speed = max(v.speed, 0.0)
 
 
-def simulate(world: World, seed: int, duration: float) -> SceneLog:
-    """Run ``duration`` seconds of ``world`` with the expert; stops early if the ego crashes."""
+def simulate(world: World, seed: int, duration: float, disturbances: tuple[Disturbance, ...] = ()) -> SceneLog:
+    """Run ``duration`` seconds of ``world`` with the expert, disturbed as listed; stops early if the ego crashes."""
     geometry = RoadGeometry(world.road.network, world.ped_crossings, world.junction_edges)
     drivable_area = geometry.drivable_area(margin=0.05)
     drivable = prep(drivable_area)
@@ -155,6 +186,7 @@ def simulate(world: World, seed: int, duration: float) -> SceneLog:
             tr.pos.append(v.position.copy()), tr.heading.append(float(v.heading)), tr.speed.append(float(v.speed))
         observe_yaw_rates(road, dt)
         road.act()
+        expert.offset = sum(d.offset for d in disturbances if d.start <= t < d.end)
         action = expert.act(t)
         ego.act(action)
         ego_log["pos"].append(ego.position.copy()), ego_log["heading"].append(float(ego.heading))
@@ -176,4 +208,4 @@ def simulate(world: World, seed: int, duration: float) -> SceneLog:
             break
     return SceneLog(world.family, world.variant, seed, dt, np.array(ego_log["pos"]), np.unwrap(ego_log["heading"]),
                     np.array(ego_log["speed"]), np.array(ego_log["accel"]), np.array(ego_log["steer"]), agents,
-                    progress, world.goal_distance, crashed, offroad, geometry)
+                    progress, world.goal_distance, crashed, offroad, geometry, tuple(disturbances))

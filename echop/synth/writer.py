@@ -71,6 +71,8 @@ class SceneJob:
     height: int
     num_keyframes: int
     traffic: float = 1.0
+    recovery_every: float = 0.0  # [s] between recovery-data disturbances (0: none; simulate.Disturbance)
+    twin_of: str = ""  # recovery data: the undisturbed scene of the same world and seed
     location: str = ""
     tile: Tile | None = None
 
@@ -214,7 +216,10 @@ def write_scene(job: SceneJob, log: SceneLog) -> SceneRecords:
     stats = {"name": job.name, "family": log.family, "variant": log.variant, "seed": log.seed,
              "route_completion": round(log.route_completion, 4), "offroad_steps": log.offroad_steps,
              "annotations": n_annotations, "instances": len(instances),
-             "mean_visibility": round(float(np.mean(visible_fracs)), 4) if visible_fracs else None}
+             "mean_visibility": round(float(np.mean(visible_fracs)), 4) if visible_fracs else None,
+             # [start, end] timestamps [us] and the offset [m] of each recovery-data disturbance (simulate.py)
+             "disturbances": [[us(d.start), us(d.end), round(d.offset, 3)] for d in log.disturbances],
+             "twin_of": job.twin_of or None}
     return SceneRecords(tables, stats)
 
 
