@@ -75,6 +75,7 @@ RUNGS: dict[str, tuple[str, str | None, list[str], str]] = {
            ["optim.epochs=2", "trunk_cache=4096"], "demo-rec"),
     "3vs": ("the same for SSR", "3v", SSR, "demo-rec"),
     "3mv": ("rung 3v with the drivable-area target", "3v", ["model.loss.drivable=1.0"], "demo-rec"),
+    "3vc": ("rung 3v with ego dropout 0.5", "3v", ["model.ego_dropout=0.5"], "demo-rec"),
     "3m30v": ("rung 3m30 with recovery data (48 training scenes), 3840 steps", "3m30", ["optim.epochs=2"],
               "demo30-rec"),
 }

@@ -213,3 +213,18 @@ def test_control_mapping():
     assert a["steering"] == pytest.approx(0.5 * agents.STEER_MAX)
     assert a["acceleration"] == pytest.approx(0.75 * agents.THROTTLE_ACCEL - agents.ROLLING * 10.0)
     assert agents.control_to_action(0.0, 0.0, 1.0, 0.0)["acceleration"] == -agents.BRAKE_DECEL
+
+
+def test_a_lateral_offset_starts_the_ego_beside_its_lane_centre_and_the_expert_drives_back():
+    import benchmarks.recovery_test as rt
+
+    route = next(r for r in load_route_set("demo")[1] if r.family == "highway")
+    for offset in (1.0, -1.0):
+        ep = Episode(route, SMALL, lateral_offset=offset)
+        assert rt.lane_distance(ep) == pytest.approx(offset, abs=0.05)
+        lane = ep.road.network.get_lane(ep.road.network.get_closest_lane_index(ep.ego.position, ep.ego.heading))
+        centre = lane.position(lane.local_coordinates(ep.ego.position)[0], 0.0)
+        lidar = np.linalg.inv(ep.lidar_to_global(0)) @ np.array([*ep.tile.to_global(centre), 0.0, 1.0])
+        assert lidar[0] == pytest.approx(offset, abs=0.05)  # moved left, the ego sees the centre to its right (lidar x)
+    d = rt.drive_offset(ExpertPolicy(), route, 1.0, 5.0, SMALL)
+    assert abs(d[-1]) < 0.2 < abs(d[0])

@@ -130,7 +130,7 @@ def drive_scene(tmp_path_factory):
 
     start = {}
 
-    def drive(world, seed, duration):
+    def drive(world, seed, duration, disturbances=()):
         t = layout()[0][world.variant].tile
         start["p0"] = p0 = t.to_global(np.array([100.0, 0.0]))
         dt = 0.02  # the pose messages' spacing: every message falls on a logged step

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from ..errors import InputError
 from ..labels import COMMANDS
@@ -102,6 +103,7 @@ def _init_worker(spec: dict, cfg: DriveConfig) -> None:
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
+    threadpool_limits(1)  # numpy's BLAS too: its threads, oversubscribed, made each 4x4 inverse cost ms
     _WORKER["policy"], _WORKER["cfg"] = make_policy(spec, cfg), cfg
 
 
@@ -120,7 +122,9 @@ def _results(spec: dict, cfg: DriveConfig, todo: list):
         try:
             policy = make_policy(spec, cfg)
             for route in todo:
-                yield route, run_route(policy, route, cfg, video=route.route_id in cfg.gif)
+                with threadpool_limits(1):
+                    res = run_route(policy, route, cfg, video=route.route_id in cfg.gif)
+                yield route, res
         finally:
             torch.set_num_threads(threads)
         return

@@ -48,13 +48,17 @@ class RouteBuildError(RuntimeError):
 class Episode:
     """A route's world, its ego and the criteria; ``step(action)`` advances one tick."""
 
-    def __init__(self, route: Route, render_size: tuple[int, int] = (640, 360)):
+    def __init__(self, route: Route, render_size: tuple[int, int] = (640, 360), lateral_offset: float = 0.0):
+        """``lateral_offset`` [m]: the ego starts this far to the left (> 0) of where the route puts it, its
+        heading unchanged (``benchmarks/recovery_test.py``)."""
         self.route = route
         try:
             self.world = world = build_world(route.family, route.seed, route.traffic)
         except Exception as e:  # noqa: BLE001 - any failure of the scenario builder is this route's
             raise RouteBuildError(f"route {route.route_id} ({route.family}, seed {route.seed}) failed to build: {e}") from e
         self.road, self.ego = world.road, world.ego
+        h = self.ego.heading  # world frame: highway-env's y points right of x, so the left normal is (sin, -cos)
+        self.ego.position = self.ego.position + lateral_offset * np.array([math.sin(h), -math.cos(h)])
         self.geometry = RoadGeometry(world.road.network, world.ped_crossings, world.junction_edges)
         self.path = route_path(self.geometry, world.route)  # the expert's 1 m centre line of the route
         self.ego.path = self.path  # NPCs predict the ego along it (RegulatedRoad)

@@ -1,0 +1,82 @@
+"""Does a planner drive back to its lane's centre? The open-loop and closed-loop scores cannot say: the expert's
+data never leaves the centre line, and neither do the benchmark's starts.
+
+    python -m benchmarks.recovery_test [--checkpoint NAME=PATH ...] [--routes v2] [--offset 1.0] [--seconds 8]
+
+Each highway route of the set (straight multi-lane roads, so the only thing to correct is the offset) is driven
+twice per planner from its usual start moved ``--offset`` metres to the left and to the right, heading unchanged
+(``Episode(lateral_offset=...)``). Nothing in the ego status says where the lane is: only the cameras show it. Every
+tick records the ego centre's distance from the centre of its nearest lane (highway-env's lane geometry). The
+script prints the mean distance at 0, 2, 4, 6 and 8 s over the routes and both sides, per planner: the
+privileged expert drives back, constant velocity (blind) does not. Writes ``<out>/recovery.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from echop.closed_loop.drive import DriveConfig, make_policy
+from echop.closed_loop.routes import load_route_set
+from echop.closed_loop.sim import SIM_HZ, Episode
+
+MARKS = (0, 2, 4, 6, 8)  # [s]
+
+
+def lane_distance(ep: Episode) -> float:
+    """[m] from the ego centre to the centre line of its nearest lane, signed (> 0: left of it)."""
+    ego = ep.ego
+    lane = ep.road.network.get_lane(ep.road.network.get_closest_lane_index(ego.position, ego.heading))
+    return -float(lane.local_coordinates(ego.position)[1])  # highway-env's lateral coordinate points right
+
+
+def drive_offset(policy, route, offset: float, seconds: float, render_size) -> list[float]:
+    ep = Episode(route, render_size, lateral_offset=offset)
+    policy.reset(ep)
+    out = [lane_distance(ep)]
+    for _ in range(int(seconds * SIM_HZ)):
+        ep.step(policy.act(ep))
+        out.append(lane_distance(ep))
+        if ep.done:
+            break
+    return out
+
+
+def main() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH")
+    ap.add_argument("--routes", default="v2")
+    ap.add_argument("--offset", type=float, default=1.0, help="[m] to each side")
+    ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument("--max-routes", type=int, default=6, help="highway routes to drive (0: all)")
+    ap.add_argument("--out", default="runs/bench")
+    args = ap.parse_args()
+    cfg = DriveConfig(checkpoints=dict(c.split("=", 1) for c in args.checkpoint))
+    routes = [r for r in load_route_set(args.routes)[1] if r.family == "highway"]
+    routes = routes[: args.max_routes] if args.max_routes else routes
+    specs = [{"planner": "expert"}, {"planner": "constant velocity"}] + [
+        {"planner": n, "checkpoint": p, "weights": cfg.weights} for n, p in cfg.checkpoints.items()]
+    results = {}
+    with threadpool_limits(1):
+        for spec in specs:
+            policy = make_policy(spec, cfg)
+            runs = {f"{r.route_id} {side:+.1f}": drive_offset(policy, r, side, args.seconds, cfg.render_size)
+                    for r in routes for side in (args.offset, -args.offset)}
+            at = {t: [abs(d[min(t * SIM_HZ, len(d) - 1)]) for d in runs.values()] for t in MARKS}
+            results[spec["planner"]] = {"mean_distance": {t: float(np.mean(v)) for t, v in at.items()}, "runs": runs}
+            print(f"{spec['planner']:>20}: " + "  ".join(f"{t} s {np.mean(v):.2f} m" for t, v in at.items()), flush=True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "recovery.json").write_text(json.dumps({"routes": [r.route_id for r in routes], "offset": args.offset,
+                                                   "planners": results}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
