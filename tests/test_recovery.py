@@ -5,8 +5,9 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
-from echop.data.infos import ego_future, lidar_to_global, load_infos
+from echop.data.infos import InfoError, ego_future, lidar_to_global, load_infos, scene_disturbances
 from echop.data.prepare import prepare
 from echop.synth.expert import route_path
 from echop.synth.generate import SynthConfig, generate
@@ -81,3 +82,11 @@ def test_recovery_data_adds_disturbed_twins_of_the_training_scenes_and_prepare_m
         assert info["fut_valid_flag"] == (len(future_ts) == 6 and all(disturbed))
         masked_inside_the_scene += disturbed.count(0.0)
     assert masked_inside_the_scene > 0
+
+
+@pytest.mark.parametrize("bad", ['{"scenes": [{"name": "scene-0001", "disturbances": [["x", 1, 0.5]]}]}',
+                                 '{"scenes": [{"disturbances": []}]}', "not json"])
+def test_a_broken_generator_record_is_named(tmp_path, bad):
+    (tmp_path / "echop_synth.json").write_text(bad)
+    with pytest.raises(InfoError, match="echop_synth.json"):
+        scene_disturbances(str(tmp_path))

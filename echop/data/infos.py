@@ -359,8 +359,12 @@ def scene_disturbances(dataroot: str) -> dict[str, list[tuple[int, int]]]:
     meta = Path(dataroot) / "echop_synth.json"
     if not meta.exists():
         return {}
-    scenes = json.loads(meta.read_text())["scenes"]
-    return {s["name"]: [(int(d[0]), int(d[1])) for d in s.get("disturbances", [])] for s in scenes}
+    try:
+        scenes = json.loads(meta.read_text())["scenes"]
+        return {s["name"]: [(int(d[0]), int(d[1])) for d in s.get("disturbances", [])] for s in scenes}
+    except (ValueError, KeyError, TypeError, IndexError, AttributeError) as e:
+        raise InfoError(f"{meta}: not the generator's record of this dataset ({type(e).__name__}: {e}); "
+                        f"regenerate the dataset with echop synth") from None
 
 
 def build_infos(nusc, scene_names: list[str], can=None, with_map: bool = True, progress=None) -> list[dict]:
