@@ -6,9 +6,10 @@ data never leaves the centre line, and neither do the benchmark's starts.
 Each highway route of the set (straight multi-lane roads, so the only thing to correct is the offset) is driven
 twice per planner from its usual start moved ``--offset`` metres to the left and to the right, heading unchanged
 (``Episode(lateral_offset=...)``). Nothing in the ego status says where the lane is: only the cameras show it. Every
-tick records the ego centre's distance from the centre of its nearest lane (highway-env's lane geometry). The
-script prints the mean distance at 0, 2, 4, 6 and 8 s over the routes and both sides, per planner: the
-privileged expert drives back, constant velocity (blind) does not. Writes ``<out>/recovery.json``.
+tick records the ego centre's signed distance from the centre of its nearest lane (> 0: left of it; highway-env's
+lane geometry). The script prints, per planner and per starting side, the mean signed distance at 0, 2, 4, 6 and
+8 s over the routes: the privileged expert drives back from both sides, constant velocity (blind) holds the
+offset, and a planner with a bias drifts the same way from both. Writes ``<out>/recovery.json``.
 """
 
 from __future__ import annotations
@@ -46,6 +47,15 @@ def drive_offset(policy, route, offset: float, seconds: float, render_size) -> l
     return out
 
 
+def summary(runs: dict[str, list[float]]) -> dict[str, dict[int, float]]:
+    """Mean signed distance [m] at each of ``MARKS`` [s], per starting side (run names end in +/-offset)."""
+    out = {}
+    for side, sign in (("left start", "+"), ("right start", "-")):
+        ds = [d for name, d in runs.items() if name.split()[-1].startswith(sign)]
+        out[side] = {t: float(np.mean([d[min(t * SIM_HZ, len(d) - 1)] for d in ds])) for t in MARKS}
+    return out
+
+
 def main() -> None:
     import torch
 
@@ -69,9 +79,10 @@ def main() -> None:
             policy = make_policy(spec, cfg)
             runs = {f"{r.route_id} {side:+.1f}": drive_offset(policy, r, side, args.seconds, cfg.render_size)
                     for r in routes for side in (args.offset, -args.offset)}
-            at = {t: [abs(d[min(t * SIM_HZ, len(d) - 1)]) for d in runs.values()] for t in MARKS}
-            results[spec["planner"]] = {"mean_distance": {t: float(np.mean(v)) for t, v in at.items()}, "runs": runs}
-            print(f"{spec['planner']:>20}: " + "  ".join(f"{t} s {np.mean(v):.2f} m" for t, v in at.items()), flush=True)
+            results[spec["planner"]] = {"mean_distance": summary(runs), "runs": runs}
+            print(f"{spec['planner']:>20}: " + " | ".join(
+                f"{side} " + " ".join(f"{t} s {v:+.2f}" for t, v in at.items())
+                for side, at in results[spec["planner"]]["mean_distance"].items()), flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "recovery.json").write_text(json.dumps({"routes": [r.route_id for r in routes], "offset": args.offset,
