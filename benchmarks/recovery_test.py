@@ -66,9 +66,10 @@ def main() -> None:
     ap.add_argument("--offset", type=float, default=1.0, help="[m] to each side")
     ap.add_argument("--seconds", type=float, default=8.0)
     ap.add_argument("--max-routes", type=int, default=6, help="highway routes to drive (0: all)")
+    ap.add_argument("--pid-frame", default="lidar", help="echop drive's --pid-frame")
     ap.add_argument("--out", default="runs/bench")
     args = ap.parse_args()
-    cfg = DriveConfig(checkpoints=dict(c.split("=", 1) for c in args.checkpoint))
+    cfg = DriveConfig(checkpoints=dict(c.split("=", 1) for c in args.checkpoint), pid_frame=args.pid_frame)
     routes = [r for r in load_route_set(args.routes)[1] if r.family == "highway"]
     routes = routes[: args.max_routes] if args.max_routes else routes
     specs = [{"planner": "expert"}, {"planner": "constant velocity"}] + [

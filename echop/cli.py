@@ -203,7 +203,7 @@ def _drive(args: argparse.Namespace) -> int:
     cfg = DriveConfig(routes=args.routes, out=args.out, checkpoints=checkpoints, references=refs,
                       plan_every=args.plan_every, command=args.nav_command, render_size=args.render_size,
                       gif=tuple(g for g in args.gif.split(",") if g), weights=args.weights, max_routes=args.max_routes,
-                      workers=args.workers)
+                      workers=args.workers, pid_frame=args.pid_frame)
     drive(cfg)
     return 0
 
@@ -348,6 +348,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", choices=("ema", "raw"), default="ema")
     p.add_argument("--max-routes", type=int, default=0, help="only the first N routes of the set (0: all)")
     p.add_argument("--workers", type=int, default=2, help="processes driving routes in parallel")
+    p.add_argument("--pid-frame", default="lidar", help="the waypoint PID's frame: lidar (the LiDAR's axes, as "
+                   "Bench2Drive's agents) or vehicle (+y along the vehicle's heading)")
     p.set_defaults(func=_drive)
 
     p = sub.add_parser("report", help="rewrite report.md from a demo's results.json (and the README's results block)")

@@ -202,6 +202,8 @@ def test_drive_cli_errors(tmp_path):
     assert r.returncode == 2 and str(bad) in r.stderr and "Traceback" not in r.stderr
     r = run("--routes", "demo", "--command", "north", "--out", str(tmp_path / "o"))
     assert r.returncode == 2 and "--command" in r.stderr
+    r = run("--routes", "demo", "--pid-frame", "north", "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and "--pid-frame" in r.stderr and "Traceback" not in r.stderr
     for workers in ("0", "-1"):
         r = run("--routes", "demo", "--workers", workers, "--out", str(tmp_path / "o"))
         assert r.returncode == 2 and "--workers" in r.stderr and "Traceback" not in r.stderr
@@ -228,3 +230,20 @@ def test_a_lateral_offset_starts_the_ego_beside_its_lane_centre_and_the_expert_d
         assert lidar[0] == pytest.approx(offset, abs=0.05)  # moved left, the ego sees the centre to its right (lidar x)
     d = rt.drive_offset(ExpertPolicy(), route, 1.0, 5.0, SMALL)
     assert abs(d[-1]) < 0.2 < abs(d[0])
+
+
+def test_the_vehicle_pid_frame_turns_the_plan_onto_the_heading_and_ends_the_rightward_drift():
+    import benchmarks.recovery_test as rt
+
+    route = next(r for r in load_route_set("demo")[1] if r.family == "highway")
+    ep = Episode(route, SMALL)
+    forward = np.linalg.inv(ep.rig["LIDAR_TOP"].sensor_to_ego()[:3, :3]) @ np.array([1.0, 0.0, 0.0])
+    assert forward[0] > 1e-3  # the nuScenes LIDAR_TOP calibration: the heading lies right of the LiDAR's +y
+    for frame, want in (("lidar", forward[:2]), ("vehicle", np.array([0.0, 1.0]))):
+        policy = ConstantVelocityPolicy(pid_frame=frame)
+        policy.reset(ep)
+        assert np.allclose(policy.to_pid @ forward[:2] / np.linalg.norm(forward[:2]), want / np.linalg.norm(want),
+                           atol=1e-9)
+    drift = {frame: rt.drive_offset(ConstantVelocityPolicy(pid_frame=frame), route, 1.0, 4.0, SMALL)[-1] - 1.0
+             for frame in ("lidar", "vehicle")}
+    assert drift["lidar"] < -0.3 and abs(drift["vehicle"]) < 0.6 * abs(drift["lidar"])

@@ -17,6 +17,7 @@ Controls -> highway-env: acceleration = throttle x ``THROTTLE_ACCEL`` - brake x 
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 
 import cv2
@@ -60,11 +61,19 @@ class WaypointPolicy(ABC):
 
     name = "waypoints"
 
-    def __init__(self, plan_every: int = KEYFRAME_TICKS, command: str = "horizon"):
-        self.plan_every, self.command_mapping = plan_every, command
+    def __init__(self, plan_every: int = KEYFRAME_TICKS, command: str = "horizon", pid_frame: str = "lidar"):
+        self.plan_every, self.command_mapping, self.pid_frame = plan_every, command, pid_frame
 
     def reset(self, ep: Episode) -> None:
         self.pid = PIDController(PIDConfig(window=2 * SIM_HZ))
+        # [2, 2] LiDAR (x right, y forward) -> the PID's frame: the same axes ("lidar", as Bench2Drive's agents
+        # use CARLA's straight-mounted LiDAR) or turned so that +y is the vehicle's heading ("vehicle"; the
+        # nuScenes LIDAR_TOP calibration is yawed 0.12 deg off it)
+        self.to_pid = np.eye(2)
+        if self.pid_frame == "vehicle":
+            forward = ep.rig[LIDAR_CHANNEL].sensor_to_ego()[0, :3]  # the ego's x (heading) axis in the LiDAR frame
+            a = math.atan2(forward[0], forward[1])  # [rad] right of the LiDAR's +y, in the ground plane
+            self.to_pid = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
         self.held: np.ndarray | None = None  # [6, 2] global frame
         self.last_plan_lidar: np.ndarray | None = None
         self.target_world = ep.sparse[min(1, len(ep.sparse) - 1)][0]
@@ -91,7 +100,8 @@ class WaypointPolicy(ABC):
         T = np.linalg.inv(ep.lidar_to_global(ep.tick))
         wp = self.held @ T[:2, :2].T + T[:2, 3]
         self.last_plan_lidar = wp
-        steer, throttle, brake, _ = self.pid.control(wp, ep.ego.speed, ep.world_to_lidar(self.target_world))
+        steer, throttle, brake, _ = self.pid.control(wp @ self.to_pid.T, ep.ego.speed,
+                                                     self.to_pid @ ep.world_to_lidar(self.target_world))
         return control_to_action(steer, throttle, brake, ep.ego.speed)
 
 
@@ -115,8 +125,9 @@ class ModelPolicy(WaypointPolicy):
     ego-status MLP reads no image, so its frames carry one grey image instead of six renders (its plans are
     the same either way; tested)."""
 
-    def __init__(self, model, cfg, name: str, plan_every: int = KEYFRAME_TICKS, command: str = "horizon"):
-        super().__init__(plan_every, command)
+    def __init__(self, model, cfg, name: str, plan_every: int = KEYFRAME_TICKS, command: str = "horizon",
+                 pid_frame: str = "lidar"):
+        super().__init__(plan_every, command, pid_frame)
         self.model, self.cfg, self.name = model.eval(), cfg, name
         self.reads_images = hasattr(model, "backbone")  # the ego-status MLP reads none
         if self.reads_images:  # each frame's image features serve three consecutive queues

@@ -46,6 +46,9 @@ class DriveConfig:
     max_routes: int = 0  # 0: all
     workers: int = 2  # processes driving routes in parallel (one torch thread each)
     restart_stale: bool = False  # results of other settings in --out: drive again (True) or refuse (False)
+    # the PID's frame: the LiDAR's axes, as Bench2Drive's agents take them ("lidar"), or the vehicle's heading
+    # ("vehicle"); the nuScenes LIDAR_TOP calibration is yawed 0.12 deg off the heading (closed_loop.md)
+    pid_frame: str = "lidar"
 
 
 def _slug(name: str) -> str:
@@ -61,6 +64,7 @@ def _sha(path: str) -> str:
 
 
 REFERENCES = ("expert", "constant velocity")
+PID_FRAMES = ("lidar", "vehicle")
 
 
 def planner_specs(cfg: DriveConfig) -> list[dict]:
@@ -87,11 +91,11 @@ def make_policy(spec: dict, cfg: DriveConfig):
     if spec["planner"] == "expert":
         return ExpertPolicy()
     if spec["planner"] == "constant velocity":
-        return ConstantVelocityPolicy(cfg.plan_every, cfg.command)
+        return ConstantVelocityPolicy(cfg.plan_every, cfg.command, cfg.pid_frame)
     from ..checkpoint import load_model
 
     model, mcfg = load_model(spec["checkpoint"], spec["weights"])
-    return ModelPolicy(model, mcfg, spec["planner"], cfg.plan_every, cfg.command)
+    return ModelPolicy(model, mcfg, spec["planner"], cfg.plan_every, cfg.command, cfg.pid_frame)
 
 
 _WORKER: dict = {}
@@ -143,6 +147,8 @@ def validate(cfg: DriveConfig):
         raise InputError(f"--plan-every must be at least 1 tick (got {cfg.plan_every})")
     if min(cfg.render_size) < 16:
         raise InputError(f"--render-size must be at least 16x16 (got {cfg.render_size})")
+    if cfg.pid_frame not in PID_FRAMES:
+        raise InputError(f"--pid-frame must be one of {', '.join(PID_FRAMES)} (got {cfg.pid_frame!r})")
     if cfg.workers < 1:
         raise InputError(f"--workers counts processes, at least 1 (got {cfg.workers})")
     name, full = load_route_set(cfg.routes)
@@ -204,6 +210,8 @@ def drive(cfg: DriveConfig, log=print) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     settings = {"route_set": set_name, "route_set_digest": set_digest, "plan_every": cfg.plan_every,
                 "command": cfg.command, "render_size": list(cfg.render_size)}
+    if cfg.pid_frame != "lidar":  # absent for the default, so that results driven before the option stay valid
+        settings["pid_frame"] = cfg.pid_frame
     results = {"settings": {**settings, "routes": len(routes)}, "planners": {}}
     for ident in specs:
         name = ident["planner"]
