@@ -21,18 +21,21 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from echop.closed_loop.drive import DriveConfig, make_policy
+from echop.closed_loop.drive import DriveConfig, make_policy, planner_specs
 from echop.closed_loop.routes import load_route_set
 from echop.closed_loop.sim import SIM_HZ, Episode
 
 MARKS = (0, 2, 4, 6, 8)  # [s]
 
 
+def nearest_lane(ep: Episode):
+    """The highway-env lane nearest to the ego (position and heading)."""
+    return ep.road.network.get_lane(ep.road.network.get_closest_lane_index(ep.ego.position, ep.ego.heading))
+
+
 def lane_distance(ep: Episode) -> float:
     """[m] from the ego centre to the centre line of its nearest lane, signed (> 0: left of it)."""
-    ego = ep.ego
-    lane = ep.road.network.get_lane(ep.road.network.get_closest_lane_index(ego.position, ego.heading))
-    return -float(lane.local_coordinates(ego.position)[1])  # highway-env's lateral coordinate points right
+    return -float(nearest_lane(ep).local_coordinates(ep.ego.position)[1])  # highway-env's lateral axis points right
 
 
 def drive_offset(policy, route, offset: float, seconds: float, render_size) -> list[float]:
@@ -47,12 +50,13 @@ def drive_offset(policy, route, offset: float, seconds: float, render_size) -> l
     return out
 
 
-def summary(runs: dict[str, list[float]]) -> dict[str, dict[int, float]]:
-    """Mean signed distance [m] at each of ``MARKS`` [s], per starting side (run names end in +/-offset)."""
+def summary(runs: dict[str, list[float]], seconds: float) -> dict[str, dict[int, float]]:
+    """Mean signed distance [m] at each of ``MARKS`` up to ``seconds``, per starting side (run names end in
+    +/-offset; a route that ended earlier counts with its last distance)."""
     out = {}
     for side, sign in (("left start", "+"), ("right start", "-")):
         ds = [d for name, d in runs.items() if name.split()[-1].startswith(sign)]
-        out[side] = {t: float(np.mean([d[min(t * SIM_HZ, len(d) - 1)] for d in ds])) for t in MARKS}
+        out[side] = {t: float(np.mean([d[min(t * SIM_HZ, len(d) - 1)] for d in ds])) for t in MARKS if t <= seconds}
     return out
 
 
@@ -72,15 +76,13 @@ def main() -> None:
     cfg = DriveConfig(checkpoints=dict(c.split("=", 1) for c in args.checkpoint), pid_frame=args.pid_frame)
     routes = [r for r in load_route_set(args.routes)[1] if r.family == "highway"]
     routes = routes[: args.max_routes] if args.max_routes else routes
-    specs = [{"planner": "expert"}, {"planner": "constant velocity"}] + [
-        {"planner": n, "checkpoint": p, "weights": cfg.weights} for n, p in cfg.checkpoints.items()]
     results = {}
     with threadpool_limits(1):
-        for spec in specs:
+        for spec in planner_specs(cfg):  # the expert, constant velocity, then the checkpoints
             policy = make_policy(spec, cfg)
             runs = {f"{r.route_id} {side:+.1f}": drive_offset(policy, r, side, args.seconds, cfg.render_size)
                     for r in routes for side in (args.offset, -args.offset)}
-            results[spec["planner"]] = {"mean_distance": summary(runs), "runs": runs}
+            results[spec["planner"]] = {"mean_distance": summary(runs, args.seconds), "runs": runs}
             print(f"{spec['planner']:>20}: " + " | ".join(
                 f"{side} " + " ".join(f"{t} s {v:+.2f}" for t, v in at.items())
                 for side, at in results[spec["planner"]]["mean_distance"].items()), flush=True)

@@ -49,7 +49,7 @@ class DemoConfig:
     keyframes: int = 40
     image_size: tuple[int, int] = (640, 360)
     traffic: float = 2.5  # denser than the default mix: 4.3 scored agents per val keyframe instead of 0.6
-    recovery_every: float = 0.0  # [s] recovery-data disturbances in the training scenes (0: none; echop synth)
+    recovery_every: float = 0.0  # [s] recovery data: disturbed twins of the training scenes (0: none; echop synth)
     epochs: int = 4  # 1920 steps of batch 1 (6, 2880 steps, would exceed make demo's 20 min)
     seed: int = 0
     save_every: int = 50

@@ -224,7 +224,7 @@ def test_a_lateral_offset_starts_the_ego_beside_its_lane_centre_and_the_expert_d
     for offset in (1.0, -1.0):
         ep = Episode(route, SMALL, lateral_offset=offset)
         assert rt.lane_distance(ep) == pytest.approx(offset, abs=0.05)
-        lane = ep.road.network.get_lane(ep.road.network.get_closest_lane_index(ep.ego.position, ep.ego.heading))
+        lane = rt.nearest_lane(ep)
         centre = lane.position(lane.local_coordinates(ep.ego.position)[0], 0.0)
         lidar = np.linalg.inv(ep.lidar_to_global(0)) @ np.array([*ep.tile.to_global(centre), 0.0, 1.0])
         assert lidar[0] == pytest.approx(offset, abs=0.05)  # moved left, the ego sees the centre to its right (lidar x)

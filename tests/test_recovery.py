@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from echop.data.infos import InfoError, ego_future, lidar_to_global, load_infos, scene_disturbances
+from echop.data.infos import InfoError, ego_future, lidar_to_global, load_infos, scene_disturbances, scene_splits
 from echop.data.prepare import prepare
 from echop.synth.expert import route_path
 from echop.synth.generate import SynthConfig, generate
@@ -90,3 +91,6 @@ def test_a_broken_generator_record_is_named(tmp_path, bad):
     (tmp_path / "echop_synth.json").write_text(bad)
     with pytest.raises(InfoError, match="echop_synth.json"):
         scene_disturbances(str(tmp_path))
+    with pytest.raises(InfoError, match="echop_synth.json"):  # the split comes from the same record
+        scene_splits(SimpleNamespace(scene=[]), str(tmp_path))
+    assert scene_disturbances(str(tmp_path / "elsewhere")) == {}  # no record: real data, no disturbances

@@ -334,13 +334,25 @@ def map_vectors(nusc_map, lidar_to_global: np.ndarray, num_pts: int = 20) -> lis
 
 
 # --------------------------------------------------------------------------------------------- the index
+def synth_record(dataroot: str, read):
+    """``read`` applied to a synthetic dataroot's ``echop_synth.json`` (the generator's record: split, per-scene
+    statistics); None for other data. A record that ``read`` cannot take is an error naming the file."""
+    meta = Path(dataroot) / "echop_synth.json"
+    if not meta.exists():
+        return None
+    try:
+        return read(json.loads(meta.read_text()))
+    except (ValueError, KeyError, TypeError, IndexError, AttributeError) as e:
+        raise InfoError(f"{meta}: not the generator's record of this dataset ({type(e).__name__}: {e}); "
+                        f"regenerate the dataset with echop synth") from None
+
+
 def scene_splits(nusc, dataroot: str) -> dict[str, list[str]]:
     """Scene names per split: the generator's split for a synthetic dataroot, else the official splits."""
-    meta = Path(dataroot) / "echop_synth.json"
     names = [s["name"] for s in nusc.scene]
-    if meta.exists():
-        split = json.loads(meta.read_text())["split"]
-        return {"train": list(split["train"]), "val": list(split["val"])}
+    split = synth_record(dataroot, lambda r: {"train": list(r["split"]["train"]), "val": list(r["split"]["val"])})
+    if split is not None:
+        return split
     from nuscenes.utils.splits import create_splits_scenes
 
     official = create_splits_scenes()
@@ -356,15 +368,8 @@ def scene_splits(nusc, dataroot: str) -> dict[str, list[str]]:
 
 def scene_disturbances(dataroot: str) -> dict[str, list[tuple[int, int]]]:
     """Each synthetic scene's recovery-data disturbances as (start, end) timestamps [us]; {} for other data."""
-    meta = Path(dataroot) / "echop_synth.json"
-    if not meta.exists():
-        return {}
-    try:
-        scenes = json.loads(meta.read_text())["scenes"]
-        return {s["name"]: [(int(d[0]), int(d[1])) for d in s.get("disturbances", [])] for s in scenes}
-    except (ValueError, KeyError, TypeError, IndexError, AttributeError) as e:
-        raise InfoError(f"{meta}: not the generator's record of this dataset ({type(e).__name__}: {e}); "
-                        f"regenerate the dataset with echop synth") from None
+    return synth_record(dataroot, lambda r: {s["name"]: [(int(d[0]), int(d[1])) for d in s.get("disturbances", [])]
+                                             for s in r["scenes"]}) or {}
 
 
 def build_infos(nusc, scene_names: list[str], can=None, with_map: bool = True, progress=None) -> list[dict]:
