@@ -39,7 +39,7 @@ class TrainConfig:
     model: ModelConfig = field(default_factory=paper)
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
-    train_infos: str = ""
+    train_infos: str = ""  # an info file, or several as a.pkl,b.pkl (a dataset and its DAgger data)
     val_infos: str = ""
     run_dir: str = "runs/echop"
     batch_size: int = 1  # per process

@@ -27,7 +27,7 @@ from .config import TrainConfig, from_dict
 from .errors import EchopError
 from .data.dataset import PlanningDataset, SkippedSamples, collate, repeat_by_command, subset_indices
 from .data.drivable import DrivableArea
-from .data.infos import load_infos
+from .data.infos import load_train_infos
 from .model.echop import EchoP
 
 
@@ -116,7 +116,7 @@ def train(cfg: TrainConfig, resume: str | None = None, log=print) -> dict:
             raise CheckpointError(f"checkpoint {resume} was trained with another model config; "
                                   f"resume with the config saved inside it (see {Path(resume).parent.parent}/config.json)")
     random.seed(cfg.seed), np.random.seed(cfg.seed), torch.manual_seed(cfg.seed)
-    infos, meta = load_infos(cfg.train_infos)
+    infos, meta = load_train_infos(cfg.train_infos)
     model = build_model(cfg).to(device)
     drivable = (DrivableArea(meta.get("dataroot"), model.encoder.cell_centres().cpu().numpy())
                 if isinstance(model, EchoP) and cfg.model.loss.drivable > 0 else None)

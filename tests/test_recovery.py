@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from echop.data.infos import InfoError, ego_future, lidar_to_global, load_infos, scene_disturbances, scene_splits
+from echop.data.infos import InfoError, SceneLabels, ego_future, lidar_to_global, load_infos, scene_labels, scene_splits
 from echop.data.prepare import prepare
 from echop.synth.expert import route_path
 from echop.synth.generate import SynthConfig, generate
@@ -44,9 +44,9 @@ def test_a_step_that_a_disturbance_reaches_is_masked_as_past_the_scenes_end(nusc
     while samples[-1]["next"]:
         samples.append(nusc.get("sample", samples[-1]["next"]))
     ts = [s["timestamp"] for s in samples]
-    disturbed = [(ts[1] + 1, ts[3] + 1)]  # starts after keyframe 1, ends after keyframe 3
+    disturbed = SceneLabels(((ts[1] + 1, ts[3] + 1),))  # starts after keyframe 1, ends after keyframe 3
 
-    def future(k, d=()):
+    def future(k, d=SceneLabels()):
         return ego_future(nusc, samples[k], np.linalg.inv(lidar_to_global(nusc, samples[k])), d)
 
     traj, mask, cmd = future(0, disturbed)
@@ -86,11 +86,12 @@ def test_recovery_data_adds_disturbed_twins_of_the_training_scenes_and_prepare_m
 
 
 @pytest.mark.parametrize("bad", ['{"scenes": [{"name": "scene-0001", "disturbances": [["x", 1, 0.5]]}]}',
-                                 '{"scenes": [{"disturbances": []}]}', "not json"])
+                                 '{"scenes": [{"disturbances": []}]}', "not json",
+                                 '{"scenes": [{"name": "scene-9000", "expert_futures": {"1": [[0.0, 1.0]]}}]}'])
 def test_a_broken_generator_record_is_named(tmp_path, bad):
     (tmp_path / "echop_synth.json").write_text(bad)
     with pytest.raises(InfoError, match="echop_synth.json"):
-        scene_disturbances(str(tmp_path))
+        scene_labels(str(tmp_path))
     with pytest.raises(InfoError, match="echop_synth.json"):  # the split comes from the same record
         scene_splits(SimpleNamespace(scene=[]), str(tmp_path))
-    assert scene_disturbances(str(tmp_path / "elsewhere")) == {}  # no record: real data, no disturbances
+    assert scene_labels(str(tmp_path / "elsewhere")) == {}  # no record: real data, no disturbances

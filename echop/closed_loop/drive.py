@@ -55,7 +55,8 @@ def _slug(name: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_")
 
 
-def _sha(path: str) -> str:
+def file_sha(path: str) -> str:
+    """The first 16 hex digits of the file's SHA-256."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
@@ -83,7 +84,7 @@ def planner_specs(cfg: DriveConfig) -> list[dict]:
         if not Path(path).is_file():
             raise InputError(f"checkpoint {path} (planner {name!r}) does not exist")
         load_model(path, cfg.weights)
-        specs.append({"planner": name, "checkpoint": str(path), "checkpoint_sha256": _sha(path), "weights": cfg.weights})
+        specs.append({"planner": name, "checkpoint": str(path), "checkpoint_sha256": file_sha(path), "weights": cfg.weights})
     return specs
 
 

@@ -15,6 +15,7 @@ import hashlib
 import json
 import os
 import pickle
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -86,22 +87,39 @@ def _walk(nusc, sample: dict, key: str, n: int) -> list[dict | None]:
 
 
 # --------------------------------------------------------------------------------------------- ego labels
-def ego_future(nusc, sample: dict, T_global_to_lidar: np.ndarray, disturbed: list[tuple[int, int]] = ()
+@dataclass(frozen=True)
+class SceneLabels:
+    """What a synthetic scene's generator record (``echop_synth.json``) says about its ego labels.
+
+    * ``disturbed``: recovery-data disturbances, (start, end) timestamps [us] (``echop synth --recovery-every``);
+    * ``expert``: DAgger scenes (``echop dagger``): sample timestamp [us] -> [6, 2] the LiDAR positions (global
+      xy) of the privileged expert driving on from that sample's state, the label in place of the logged drive."""
+
+    disturbed: tuple[tuple[int, int], ...] = ()
+    expert: dict[int, np.ndarray] = field(default_factory=dict)
+
+
+def ego_future(nusc, sample: dict, T_global_to_lidar: np.ndarray, labels: SceneLabels = SceneLabels()
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``gt_ego_fut_trajs`` [6, 2] (per-step offsets), ``gt_ego_fut_masks`` [6] and ``gt_ego_fut_cmd`` [3].
 
-    ``disturbed``: the scene's recovery-data disturbances, (start, end) timestamps [us]. A future step that a
-    disturbance reaches (the sample before its end, the step after its start) is no label: it is masked and
-    treated as VAD treats a step past the scene's end."""
+    A future step that a recovery-data disturbance reaches (the sample before its end, the step after its start)
+    is no label: it is masked and treated as VAD treats a step past the scene's end. A DAgger sample's future is
+    the expert's (``labels.expert``), not the logged one."""
     pos = [np.zeros(2)]
     mask = np.zeros(FUTURE_STEPS, np.float32)
     t0 = sample["timestamp"]
-    for k, s in enumerate(_walk(nusc, sample, "next", FUTURE_STEPS)):
-        if s is None or any(t0 < end and s["timestamp"] > start for start, end in disturbed):
-            pos.append(pos[-1])
-            continue
-        pos.append((T_global_to_lidar @ lidar_to_global(nusc, s)[:, 3])[:2])
-        mask[k] = 1.0
+    expert = labels.expert.get(t0)
+    if expert is not None:
+        pos += [(T_global_to_lidar @ np.array([x, y, 0.0, 1.0]))[:2] for x, y in expert]
+        mask[:] = 1.0
+    else:
+        for k, s in enumerate(_walk(nusc, sample, "next", FUTURE_STEPS)):
+            if s is None or any(t0 < end and s["timestamp"] > start for start, end in labels.disturbed):
+                pos.append(pos[-1])
+                continue
+            pos.append((T_global_to_lidar @ lidar_to_global(nusc, s)[:, 3])[:2])
+            mask[k] = 1.0
     pos = np.array(pos)
     cmd = np.zeros(3, np.float32)
     cmd[vad_command(pos[-1])] = 1.0
@@ -366,17 +384,22 @@ def scene_splits(nusc, dataroot: str) -> dict[str, list[str]]:
     return {"train": [n for n in names if n in train], "val": [n for n in names if n not in train]}
 
 
-def scene_disturbances(dataroot: str) -> dict[str, list[tuple[int, int]]]:
-    """Each synthetic scene's recovery-data disturbances as (start, end) timestamps [us]; {} for other data."""
-    return synth_record(dataroot, lambda r: {s["name"]: [(int(d[0]), int(d[1])) for d in s.get("disturbances", [])]
-                                             for s in r["scenes"]}) or {}
+def scene_labels(dataroot: str) -> dict[str, SceneLabels]:
+    """Each synthetic scene's ``SceneLabels`` from the generator's record; {} for other data."""
+    def read(r):
+        return {s["name"]: SceneLabels(tuple((int(d[0]), int(d[1])) for d in s.get("disturbances", [])),
+                                       {int(t): np.asarray(p, np.float64).reshape(FUTURE_STEPS, 2)
+                                        for t, p in s.get("expert_futures", {}).items()})
+                for s in r["scenes"]}
+
+    return synth_record(dataroot, read) or {}
 
 
 def build_infos(nusc, scene_names: list[str], can=None, with_map: bool = True, progress=None) -> list[dict]:
     """One VAD-style info per keyframe of ``scene_names``, scene by scene, in time order."""
     from nuscenes.map_expansion.map_api import NuScenesMap
 
-    disturbances = scene_disturbances(nusc.dataroot)
+    labels = scene_labels(nusc.dataroot)
     maps: dict[str, object] = {}
     wanted = set(scene_names)
     infos = []
@@ -389,7 +412,7 @@ def build_infos(nusc, scene_names: list[str], can=None, with_map: bool = True, p
         sample, frame_idx = nusc.get("sample", scene["first_sample_token"]), 0
         while sample is not None:
             infos.append(_info(nusc, can, sample, scene, location, frame_idx, maps.get(location),
-                               disturbances.get(scene["name"], [])))
+                               labels.get(scene["name"], SceneLabels())))
             if progress is not None:
                 progress()
             sample = nusc.get("sample", sample["next"]) if sample["next"] else None
@@ -414,7 +437,7 @@ def lidar_sweeps(nusc, lidar_sd: dict, lidar_cs: dict, lidar_pose: dict, max_swe
 
 
 def _info(nusc, can, sample: dict, scene: dict, location: str, frame_idx: int, nusc_map,
-          disturbed: list[tuple[int, int]]) -> dict:
+          labels: SceneLabels) -> dict:
     lidar_sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
     lidar_cs, lidar_pose = _lidar_pose(nusc, sample)
     lidar_path = os.path.join(nusc.dataroot, lidar_sd["filename"])
@@ -433,7 +456,7 @@ def _info(nusc, can, sample: dict, scene: dict, location: str, frame_idx: int, n
                      "ego2global_translation": pose["translation"], "ego2global_rotation": pose["rotation"],
                      "timestamp": sd["timestamp"], "sensor2lidar_rotation": s2l[:3, :3], "sensor2lidar_translation": s2l[:3, 3],
                      "cam_intrinsic": np.array(cs["camera_intrinsic"])}
-    fut, fut_mask, cmd = ego_future(nusc, sample, g2l, disturbed)
+    fut, fut_mask, cmd = ego_future(nusc, sample, g2l, labels)
     his = ego_history(nusc, sample, g2l)
     can_vec = can_bus_vector(can, scene["name"], sample["timestamp"])
     info = {
@@ -537,4 +560,23 @@ def load_infos(path: str | Path, dataroot: str | None = None) -> tuple[list[dict
         if dataroot is not None and Path(dataroot).resolve() != Path(meta["dataroot"]):
             raise InfoError(f"info file {path} was built from {meta['dataroot']}, not {Path(dataroot).resolve()}; "
                             f"rebuild it with `echop prepare --dataroot {dataroot}`")
+    return infos, meta
+
+
+def load_train_infos(paths: str) -> tuple[list[dict], dict]:
+    """The infos of one info file, or of several given as ``a.pkl,b.pkl`` (a dataset and its DAgger data,
+    ``echop dagger``), one file after the other, with the first file's metadata. A sample token that two files
+    share is an error: images and features are cached by token."""
+    infos, meta, seen = [], None, {}
+    for path in [p for p in paths.split(",") if p]:
+        more, m = load_infos(path)
+        for info in more:
+            if info["token"] in seen:
+                raise InfoError(f"info files {seen[info['token']]} and {path} both hold sample {info['token']}; "
+                                f"train on datasets with scenes of their own (echop dagger --first-scene)")
+            seen[info["token"]] = path
+        infos += more
+        meta = m if meta is None else meta
+    if meta is None:
+        raise InfoError("train_infos is empty; give an info file built by `echop prepare`")
     return infos, meta

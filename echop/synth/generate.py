@@ -31,7 +31,7 @@ from ..errors import InputError
 from .mapexport import layout, map_records, write_maps
 from .scenarios import FAMILIES, LOCATIONS, build_world
 from .simulate import disturbance_schedule, simulate
-from .writer import CHANNELS, SceneJob, SceneRecords, static_tables, write_scene
+from .writer import CHANNELS, KEYFRAME_DT, WARMUP, SceneJob, SceneRecords, static_tables, write_scene
 
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log", "scene",
           "sample", "sample_data", "sample_annotation", "map")
@@ -124,11 +124,23 @@ def family_plan(cfg: SynthConfig) -> list[str]:
     return plan[: cfg.scenes]
 
 
+def scene_duration(num_keyframes: int) -> float:
+    """[s] simulated for a scene of ``num_keyframes``: the warm-up, the keyframes and the tail."""
+    return WARMUP + (num_keyframes - 1) * KEYFRAME_DT + SCENE_TAIL
+
+
+def place(job: SceneJob, variant: str) -> SceneJob:
+    """The job with the map tile and location of its world's variant (``mapexport.layout``)."""
+    placed, _ = layout()
+    job.tile, job.location = placed[variant].tile, placed[variant].location
+    return job
+
+
 def _run_scene(job: SceneJob) -> SceneRecords:
     import cv2
 
     cv2.setNumThreads(1)
-    duration = 1.5 + (job.num_keyframes - 1) * 0.5 + SCENE_TAIL
+    duration = scene_duration(job.num_keyframes)
     rejected = []
     for attempt in range(MAX_ATTEMPTS):
         sub_seed = job.seed * 1000 + attempt
@@ -140,15 +152,20 @@ def _run_scene(job: SceneJob) -> SceneRecords:
         rejected.append(sub_seed)
     else:
         raise RuntimeError(f"{job.name}: the expert crashed in {MAX_ATTEMPTS} attempts ({job.family}); try another --seed")
-    placed, _ = layout()
-    job.tile, job.location = placed[log.variant].tile, placed[log.variant].location
-    records = write_scene(job, log)
+    records = write_scene(place(job, log.variant), log)
     records.stats["rejected_attempts"] = len(rejected)
     return records
 
 
 def generate(cfg: SynthConfig, progress=None) -> dict:
     """Write the dataset described by ``cfg``; returns the summary stored in ``echop_synth.json``."""
+    return write_dataset(cfg, lambda root: scene_jobs(cfg, root), _run_scene, lambda i: _is_val(i, cfg), progress)
+
+
+def write_dataset(cfg: SynthConfig, make_jobs, run_scene, is_val, progress=None, record: dict | None = None) -> dict:
+    """Write a dataset of the scenes ``make_jobs(root)`` lists, each simulated and written by ``run_scene(job)``
+    (a module-level function, for the worker processes); scene ``i < cfg.scenes`` is a val scene where
+    ``is_val(i)``. ``record`` is added to ``echop_synth.json``. Returns the summary stored there."""
     out = validate(cfg)
     t_start = time.time()
     tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
@@ -158,7 +175,7 @@ def generate(cfg: SynthConfig, progress=None) -> dict:
         for sub in [cfg.version, "maps", "can_bus", *(f"samples/{ch}" for ch in CHANNELS)]:
             (tmp / sub).mkdir(parents=True, exist_ok=True)
         write_maps(tmp)
-        jobs = scene_jobs(cfg, str(tmp))
+        jobs = make_jobs(str(tmp))
         tables = {k: list(v) for k, v in static_tables().items()}
         for k in TABLES:
             tables.setdefault(k, [])
@@ -167,12 +184,12 @@ def generate(cfg: SynthConfig, progress=None) -> dict:
             # spawn, not fork: the caller may already run torch's OpenMP threads (echop demo, the tests),
             # whose locks a forked child can inherit held, and then hang.
             with mp.get_context("spawn").Pool(min(cfg.workers, len(jobs))) as pool:
-                results = pool.imap(_run_scene, jobs)
+                results = pool.imap(run_scene, jobs)
                 for rec in results:
                     _merge(tables, rec, stats, progress)
         else:
             for job in jobs:
-                _merge(tables, _run_scene(job), stats, progress)
+                _merge(tables, run_scene(job), stats, progress)
         logs_by_loc: dict[str, list[str]] = {}
         for log in tables["log"]:
             logs_by_loc.setdefault(log["location"], []).append(log["token"])
@@ -180,11 +197,11 @@ def generate(cfg: SynthConfig, progress=None) -> dict:
         for name in TABLES:
             with open(tmp / cfg.version / f"{name}.json", "w") as f:
                 json.dump(tables[name], f, indent=0, separators=(",", ":"))
-        val = [s["name"] for i, s in enumerate(stats[: cfg.scenes]) if _is_val(i, cfg)]
+        val = [s["name"] for i, s in enumerate(stats[: cfg.scenes]) if is_val(i)]
         summary = {"generator": "echop.synth", "format": SYNTH_FORMAT, "echop_version": __version__, "config": asdict(cfg) | {"out": None},
                    "version": cfg.version, "locations": dict(LOCATIONS),
                    "split": {"train": [s["name"] for s in stats if s["name"] not in val], "val": val},
-                   "scenes": stats}
+                   "scenes": stats, **(record or {})}
         with open(tmp / "echop_synth.json", "w") as f:
             json.dump(summary, f, indent=1)
         _replace(tmp, out)

@@ -65,6 +65,9 @@ class SceneLog:
     offroad_steps: int  # steps with > 5 % of the ego footprint off the drivable area
     geometry: RoadGeometry
     disturbances: tuple[Disturbance, ...] = ()
+    # DAgger (``echop.closed_loop.dagger``): keyframe index -> [6, 3] the privileged expert's own drive from that
+    # keyframe's state, box centre (world) and heading at +0.5 ... +3 s; the label in place of the logged future
+    expert_futures: dict[int, np.ndarray] = field(default_factory=dict)
 
     @property
     def num_steps(self) -> int:
@@ -122,6 +125,26 @@ def disturbance_schedule(rng: np.random.Generator, duration: float, every: float
     return out
 
 
+class AgentRecorder:
+    """Logs every NPC's state step by step into ``agents`` (track id -> ``AgentTrack``)."""
+
+    def __init__(self):
+        self.agents: dict[int, AgentTrack] = {}
+        self.ids: dict[int, int] = {}
+
+    def record(self, road, ego, step: int) -> None:
+        for v in road.vehicles:
+            if v is ego:
+                continue
+            tid = self.ids.setdefault(id(v), len(self.ids))
+            tr = self.agents.get(tid)
+            if tr is None or tr.first_step + len(tr.pos) != step:  # new, or re-appearing object id
+                if tr is not None:
+                    tid = self.ids[id(v)] = len(self.ids) + 1000000
+                tr = self.agents[tid] = AgentTrack(tid, v.category, (v.LENGTH, v.WIDTH, v.height), v.paint, step)
+            tr.pos.append(v.position.copy()), tr.heading.append(float(v.heading)), tr.speed.append(float(v.speed))
+
+
 def _lerp(a, b, u):
     return a + (b - a) * u
 
@@ -153,6 +176,12 @@ def clamp_speeds(road) -> None:
         v.speed = max(v.speed, 0.0)
 
 
+def off_road(ego, drivable, drivable_area) -> bool:
+    """More than 5 % of the ego's footprint off the drivable area (``drivable`` is the area, prepared)."""
+    footprint = Polygon(ego.polygon()[:4])
+    return not drivable.contains(footprint) and footprint.difference(drivable_area).area > 0.05 * footprint.area
+
+
 def simulate(world: World, seed: int, duration: float, disturbances: tuple[Disturbance, ...] = ()) -> SceneLog:
     """Run ``duration`` seconds of ``world`` with the expert, disturbed as listed; stops early if the ego crashes."""
     geometry = RoadGeometry(world.road.network, world.ped_crossings, world.junction_edges)
@@ -162,8 +191,7 @@ def simulate(world: World, seed: int, duration: float, disturbances: tuple[Distu
     expert = Expert(ego, geometry, world.route, world.desired_speed, world.lane_changes)
     dt = 1.0 / SIM_HZ
     n_steps = int(round(duration * SIM_HZ)) + 1
-    agents: dict[int, AgentTrack] = {}
-    ids: dict[int, int] = {}
+    recorder = AgentRecorder()
     wreck_since: dict[int, float] = {}
     ego_log = {k: [] for k in ("pos", "heading", "speed", "accel", "steer")}
     progress, offroad, crashed = 0.0, 0, False
@@ -173,17 +201,7 @@ def simulate(world: World, seed: int, duration: float, disturbances: tuple[Distu
         if step % SIM_HZ == 0 and world.maintain is not None:
             world.maintain(t)
         remove_wrecks(road, wreck_since, t)
-        # Log the state at time t.
-        for v in road.vehicles:
-            if v is ego:
-                continue
-            tid = ids.setdefault(id(v), len(ids))
-            tr = agents.get(tid)
-            if tr is None or tr.first_step + len(tr.pos) != step:  # new, or re-appearing object id
-                if tr is not None:
-                    tid = ids[id(v)] = len(ids) + 1000000
-                tr = agents[tid] = AgentTrack(tid, v.category, (v.LENGTH, v.WIDTH, v.height), v.paint, step)
-            tr.pos.append(v.position.copy()), tr.heading.append(float(v.heading)), tr.speed.append(float(v.speed))
+        recorder.record(road, ego, step)  # the state at time t
         observe_yaw_rates(road, dt)
         road.act()
         expert.offset = sum(d.offset for d in disturbances if d.start <= t < d.end)
@@ -200,12 +218,10 @@ def simulate(world: World, seed: int, duration: float, disturbances: tuple[Distu
         if abs(r) < 3.0 or expert.lc_start is not None:
             progress += float(np.linalg.norm(ego.position - last_pos))
         last_pos = ego.position.copy()
-        footprint = Polygon(ego.polygon()[:4])
-        if not drivable.contains(footprint):
-            offroad += int(footprint.difference(drivable_area).area > 0.05 * footprint.area)
+        offroad += off_road(ego, drivable, drivable_area)
         if ego.crashed:
             crashed = True
             break
     return SceneLog(world.family, world.variant, seed, dt, np.array(ego_log["pos"]), np.unwrap(ego_log["heading"]),
-                    np.array(ego_log["speed"]), np.array(ego_log["accel"]), np.array(ego_log["steer"]), agents,
+                    np.array(ego_log["speed"]), np.array(ego_log["accel"]), np.array(ego_log["steer"]), recorder.agents,
                     progress, world.goal_distance, crashed, offroad, geometry, tuple(disturbances))

@@ -24,6 +24,7 @@ from .render import BoxState, CameraRenderer, make_style
 from .simulate import SceneLog
 
 KEYFRAME_DT = 0.5  # [s]
+WARMUP = 1.5  # [s] simulated before the first keyframe
 ANNOTATION_RANGE = 60.0  # [m] NPCs closer than this to the ego are annotated
 BASE_TIME_US = 1533110400_000000  # 2018-08-01 08:00 UTC
 VISIBILITY_BINS = ((0.4, "1"), (0.6, "2"), (0.8, "3"), (1.01, "4"))  # upper bound -> visibility token
@@ -126,8 +127,7 @@ def write_scene(job: SceneJob, log: SceneLog) -> SceneRecords:
                 out.append((a, np.array([*tile.to_global(c), a.size[2] / 2]), Tile.yaw(h), v))
         return out
 
-    warmup = 1.5
-    key_times = [warmup + k * KEYFRAME_DT for k in range(job.num_keyframes)]
+    key_times = [WARMUP + k * KEYFRAME_DT for k in range(job.num_keyframes)]
     sample_toks = [token(job.name, "sample", k) for k in range(job.num_keyframes)]
     sd_prev = {ch: "" for ch in CHANNELS}
     sd_rows = {ch: [] for ch in CHANNELS}
@@ -213,6 +213,14 @@ def write_scene(job: SceneJob, log: SceneLog) -> SceneRecords:
                             "name": job.name, "description": f"synthetic {log.family} ({log.variant}), "
                                                              f"{len(instances)} annotated vehicle tracks"})
     _write_can_bus(root, job.name, log, ego_pose, us, key_times, tile)
+    lidar2ego = rig[LIDAR_CHANNEL].sensor_to_ego()
+    expert_futures = {}  # sample timestamp -> [6, 2] the expert's LiDAR positions (global xy)
+    for k, fut in sorted(log.expert_futures.items()):
+        steps = []
+        for c, h in zip(fut[:, :2], fut[:, 2]):
+            yaw = Tile.yaw(h)
+            steps.append((pose_matrix(ego_pose_from_center(tile.to_global(c), yaw), yaw) @ lidar2ego)[:2, 3].round(4).tolist())
+        expert_futures[str(us(key_times[k]))] = steps
     stats = {"name": job.name, "family": log.family, "variant": log.variant, "seed": log.seed,
              "route_completion": round(log.route_completion, 4), "offroad_steps": log.offroad_steps,
              "annotations": n_annotations, "instances": len(instances),
@@ -220,6 +228,8 @@ def write_scene(job: SceneJob, log: SceneLog) -> SceneRecords:
              # [start, end] timestamps [us] and the offset [m] of each recovery-data disturbance (simulate.py)
              "disturbances": [[us(d.start), us(d.end), round(d.offset, 3)] for d in log.disturbances],
              "twin_of": job.twin_of or None}
+    if expert_futures:
+        stats["expert_futures"] = expert_futures
     return SceneRecords(tables, stats)
 
 
