@@ -12,7 +12,9 @@ rounding of training's arithmetic, and with it the numbers (rung 2s's SSR scored
 threads, 1.125 m on one). Writes ``<out>/ladder.json`` and ``<out>/ladder.md``. Rungs on other training data
 generate their own dataset (``DATASETS``): ``data/demo30``, the demo's generator settings with 30 scenes,
 whose first 15 are the demo's; ``data/demo_rec`` and ``data/demo30_rec``, the same with recovery data
-(``echop synth --recovery-every 6``), whose val scenes are untouched. All are evaluated on the demo's val split.
+(``echop synth --recovery-every 6``), whose val scenes are untouched. The DAgger rungs (``DAGGER_ROUNDS``) add
+``data/dagger_<out>_<rung>``: the demo's training scenes driven by a rung's checkpoint and labelled by the expert
+(``echop dagger``). All are evaluated on the demo's val split.
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ from pathlib import Path
 
 import torch
 
-from echop.stages import VERSION, ensure_dataset, ensure_evaluated, ensure_infos, ensure_trained, write_json
+from echop.closed_loop.dagger import DaggerConfig
+from echop.stages import VERSION, ensure_dagger, ensure_dataset, ensure_evaluated, ensure_infos, ensure_trained, write_json
 
 OLD_TINY = ["model.backbone.out_stage=4", "trunk_cache=0", "optim.epochs=2", "data.photometric=true", "data.grid_mask=true",
             "data.image_cache=0"]
@@ -76,9 +79,19 @@ RUNGS: dict[str, tuple[str, str | None, list[str], str]] = {
     "3vs": ("the same for SSR", "3v", SSR, "demo-rec"),
     "3mv": ("rung 3v with the drivable-area target", "3v", ["model.loss.drivable=1.0"], "demo-rec"),
     "3vc": ("rung 3v with ego dropout 0.5", "3v", ["model.ego_dropout=0.5"], "demo-rec"),
+    "3d": ("rung 3 with one round of DAgger (`echop dagger`): rung 3 drives the 12 training scenes, the expert labels "
+           "every keyframe it reaches; trained on the demo's and these 480 samples, 2 epochs, 1920 steps", "3",
+           ["optim.epochs=2", "trunk_cache=4096"], "demo+dagger"),
+    "3dd": ("rung 3d with a second round: rung 3d drives them too; trained on the demo's and both rounds' 1440 samples, "
+            "2 epochs, 2880 steps", "3d", ["trunk_cache=6144"], "demo+dagger"),
     "3m30v": ("rung 3m30 with recovery data (48 training scenes), 3840 steps", "3m30", ["optim.epochs=2"],
               "demo30-rec"),
 }
+
+
+# DAgger rungs: the rungs whose checkpoints each drive one round of ``echop dagger`` on the demo's training scenes;
+# the rung trains on the demo's data and every round's
+DAGGER_ROUNDS = {"3d": ("3",), "3dd": ("3", "3d")}
 
 
 def overrides(name: str) -> list[str]:
@@ -133,12 +146,26 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     record = out / "ladder.json"
     results = json.loads(record.read_text()) if record.is_file() else {}
+
+    def config(name: str):
+        if RUNGS[name][3] == "demo+dagger":
+            rounds = [dagger_round(learner, k) for k, learner in enumerate(DAGGER_ROUNDS[name])]
+            train = ",".join([str(paths["train"]), *map(str, rounds)])
+        else:
+            train = ensure_infos(ensure_dataset(replace(demo, **DATASETS[RUNGS[name][3]]).synth()), VERSION)["train"]
+        return load("tiny", None, [f"train_infos={train}", f"val_infos={paths['val']}", f"run_dir={out / f'rung{name}'}",
+                                   f"seed={demo.seed}", f"save_every={demo.save_every}", "keep_last=1", *overrides(name)])
+
+    def dagger_round(learner: str, k: int) -> Path:
+        """The train infos of the DAgger data that rung ``learner`` drives (trained first if it is not yet)."""
+        checkpoint = ensure_trained(f"rung {learner}", config(learner))["checkpoint"]
+        root = ensure_dagger(DaggerConfig(checkpoint=checkpoint, data=str(demo.data), out=f"data/dagger_{out.name}_{learner}",
+                                          first_scene=9000 + 500 * k))
+        return ensure_infos(root, VERSION)["train"]
+
     for name in names:
-        train = ensure_infos(ensure_dataset(replace(demo, **DATASETS[RUNGS[name][3]]).synth()), VERSION)["train"]
         run = out / f"rung{name}"
-        cfg = load("tiny", None, [f"train_infos={train}", f"val_infos={paths['val']}", f"run_dir={run}", f"seed={demo.seed}",
-                                  f"save_every={demo.save_every}", "keep_last=1", *overrides(name)])
-        trained = ensure_trained(f"rung {name}", cfg)
+        trained = ensure_trained(f"rung {name}", config(name))
         metrics = ensure_evaluated(f"rung {name}", Path(trained["checkpoint"]), paths["val"], run / "eval")
         results[name] = {"change": RUNGS[name][0], "overrides": overrides(name), "train_seconds": trained["train_seconds"],
                          "steps": trained["steps"], "metrics": metrics,

@@ -208,6 +208,24 @@ def _drive(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dagger(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from .closed_loop.dagger import DaggerConfig, base_scenes, dagger, summary_line, validate
+
+    cfg = DaggerConfig(checkpoint=args.checkpoint, data=args.data, out=args.out, beta=args.beta, takeover_m=args.takeover_m,
+                       pid_frame=args.pid_frame, weights=args.weights, seed=args.seed, first_scene=args.first_scene,
+                       max_scenes=args.max_scenes, workers=args.workers, overwrite=args.overwrite)
+    validate(cfg)
+    bar = tqdm(total=len(base_scenes(cfg.data)[1][: cfg.max_scenes or None]), unit="scene", desc="echop dagger")
+    summary = dagger(cfg, progress=lambda s: (bar.update(1), bar.set_postfix_str(f"{s['dagger_of']} {s['family']}")))
+    bar.close()
+    print(f"{args.out}: {summary_line(summary)} ({summary['seconds']:.0f} s); build its infos with "
+          f"`echop prepare --dataroot {args.out} --version {summary['version']} --splits train "
+          f"--out {Path(args.out).parent / 'infos' / Path(args.out).name}_train.pkl`")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="echop", description="Echo Planning for Autonomous Driving")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -351,6 +369,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pid-frame", default="lidar", help="the waypoint PID's frame: lidar (the LiDAR's axes, as "
                    "Bench2Drive's agents) or vehicle (+y along the vehicle's heading)")
     p.set_defaults(func=_drive)
+
+    p = sub.add_parser("dagger", help="DAgger: drive a checkpoint on a synthetic dataset's training scenes and write "
+                                      "the states it reaches, labelled with the privileged expert's drive, as a dataset")
+    p.add_argument("--checkpoint", required=True, help="the learner (an echop checkpoint)")
+    p.add_argument("--data", required=True, help="an echop synth dataroot whose training scenes are driven again")
+    p.add_argument("--out", required=True, help="dataroot to create")
+    p.add_argument("--beta", type=float, default=0.0, help="probability that the expert drives each 0.5 s (0-1)")
+    p.add_argument("--takeover-m", type=float, default=1.5,
+                   help="the expert takes over beyond this distance [m] from the route's centre line")
+    p.add_argument("--pid-frame", default="vehicle", help="the learner's PID frame (lidar or vehicle), as in echop drive")
+    p.add_argument("--weights", choices=("ema", "raw"), default="ema")
+    p.add_argument("--seed", type=int, default=0, help="seed of the expert/learner mixture")
+    p.add_argument("--first-scene", type=int, default=9000,
+                   help="number of the first scene's name (scene-NNNN); datasets trained together need their own")
+    p.add_argument("--max-scenes", type=int, default=0, help="only the first N training scenes (0: all)")
+    p.add_argument("--workers", type=int, default=2, help="worker processes (the output does not depend on it)")
+    p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
+    p.set_defaults(func=_dagger)
 
     p = sub.add_parser("report", help="rewrite report.md from a demo's results.json (and the README's results block)")
     p.add_argument("--run", default="runs/demo")

@@ -83,6 +83,28 @@ def ensure_dataset(synth, log=print) -> Path:
     return root
 
 
+def ensure_dagger(cfg, log=print) -> Path:
+    """``echop dagger`` with ``cfg`` (a ``DaggerConfig``) unless its folder already holds the data of the same
+    settings, base dataset and learner checkpoint."""
+    from dataclasses import replace
+
+    from tqdm import tqdm
+
+    from .closed_loop.dagger import base_scenes, dagger, settings, summary_line
+
+    root = Path(cfg.out)
+    meta = read_json(root / "echop_synth.json") if (root / "echop_synth.json").is_file() else None
+    if meta is not None and meta.get("dagger") == settings(cfg):
+        log(f"[dagger] reusing {root} (delete it to drive again)")
+        return root
+    if meta is None and root.exists() and any(root.iterdir()):
+        raise InputError(f"{root} is not empty and holds no echop dataset (no echop_synth.json); it will not be overwritten")
+    with tqdm(total=len(base_scenes(cfg.data)[1][: cfg.max_scenes or None]), unit="scene", desc="[dagger]") as bar:
+        summary = dagger(replace(cfg, overwrite=True), progress=lambda s: bar.update(1))
+    log(f"[dagger] {root}: {summary_line(summary)} ({summary['seconds']:.0f} s)")
+    return root
+
+
 def ensure_infos(root: Path, version: str = VERSION, log=print) -> dict[str, Path]:
     """``echop prepare`` into ``<root>/../infos/<root name>_{split}.pkl``; reused unless stale."""
     from tqdm import tqdm
