@@ -84,6 +84,8 @@ RUNGS: dict[str, tuple[str, str | None, list[str], str]] = {
            ["optim.epochs=2", "trunk_cache=4096"], "demo+dagger"),
     "3dd": ("rung 3d with a second round: rung 3d drives them too; trained on the demo's and both rounds' 1440 samples, "
             "2 epochs, 2880 steps", "3d", ["trunk_cache=6144"], "demo+dagger"),
+    "3seed1": ("rung 3 with training seed 1", "3", ["seed=1"], "demo"),
+    "3dseed1": ("rung 3d with training seed 1, its round driven by rung 3seed1", "3d", ["seed=1"], "demo+dagger"),
     "3m30v": ("rung 3m30 with recovery data (48 training scenes), 3840 steps", "3m30", ["optim.epochs=2"],
               "demo30-rec"),
 }
@@ -91,7 +93,7 @@ RUNGS: dict[str, tuple[str, str | None, list[str], str]] = {
 
 # DAgger rungs: the rungs whose checkpoints each drive one round of ``echop dagger`` on the demo's training scenes;
 # the rung trains on the demo's data and every round's
-DAGGER_ROUNDS = {"3d": ("3",), "3dd": ("3", "3d")}
+DAGGER_ROUNDS = {"3d": ("3",), "3dd": ("3", "3d"), "3dseed1": ("3seed1",)}
 
 
 def overrides(name: str) -> list[str]:
