@@ -79,6 +79,12 @@ def test_dagger_writes_a_dataset_that_prepare_labels_with_the_experts_drive(tiny
                      "--workers", "1", "--beta", "0.3", "--first-scene", "9100"]) == 0
     record = json.loads((out / "echop_synth.json").read_text())
     scenes = record["scenes"]
+    two = tmp_path / "two_workers"  # the same data from two worker processes
+    dagger(DaggerConfig(checkpoint=checkpoint, data=str(root), out=str(two), max_scenes=2, workers=2, beta=0.3,
+                        first_scene=9100))
+    assert json.loads((two / "echop_synth.json").read_text())["scenes"] == scenes
+    for table in ("ego_pose", "sample_annotation"):
+        assert (two / record["version"] / f"{table}.json").read_bytes() == (out / record["version"] / f"{table}.json").read_bytes()
     assert [s["name"] for s in scenes] == ["scene-9100", "scene-9101"] == record["split"]["train"] and not record["split"]["val"]
     assert [s["dagger_of"] for s in scenes] == summary["split"]["train"][:2] and record["dagger"]["beta"] == 0.3
     assert all(s["dagger"]["learner_ticks"] > 0 and s["dagger"]["expert_ticks"] > 0 for s in scenes)  # the mixture

@@ -156,14 +156,9 @@ def _learner(job: DaggerJob):
     """The learner's policy, loaded once per process."""
     key = (job.checkpoint, job.weights, job.pid_frame)
     if key not in _POLICY:
-        import torch
-        from threadpoolctl import threadpool_limits
-
         from ..checkpoint import load_model
         from .agents import ModelPolicy
 
-        torch.set_num_threads(1)
-        threadpool_limits(1)
         model, mcfg = load_model(job.checkpoint, job.weights)
         _POLICY.clear()
         _POLICY[key] = ModelPolicy(model, mcfg, "learner", pid_frame=job.pid_frame)
@@ -171,10 +166,20 @@ def _learner(job: DaggerJob):
 
 
 def run_scene(job: DaggerJob) -> SceneRecords:
+    """Drive and write one scene, on one torch, BLAS and OpenCV thread (as ``echop drive``'s workers: the
+    plans, hence the data, do not depend on ``--workers``); the caller's thread settings are restored."""
     import cv2
+    import torch
+    from threadpoolctl import threadpool_limits
 
     cv2.setNumThreads(1)
-    log, counts = drive_scene(job, _learner(job))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with threadpool_limits(1):
+            log, counts = drive_scene(job, _learner(job))
+    finally:
+        torch.set_num_threads(threads)
     records = write_scene(place(job, log.variant), log)
     records.stats.update(dagger_of=job.of, dagger=counts)
     return records
