@@ -211,13 +211,13 @@ def _drive(args: argparse.Namespace) -> int:
 def _dagger(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from .closed_loop.dagger import DaggerConfig, base_scenes, dagger, summary_line, validate
+    from .closed_loop.dagger import DaggerConfig, dagger, scenes_to_drive, summary_line, validate
 
     cfg = DaggerConfig(checkpoint=args.checkpoint, data=args.data, out=args.out, beta=args.beta, takeover_m=args.takeover_m,
                        pid_frame=args.pid_frame, weights=args.weights, seed=args.seed, first_scene=args.first_scene,
                        max_scenes=args.max_scenes, workers=args.workers, overwrite=args.overwrite)
     validate(cfg)
-    bar = tqdm(total=len(base_scenes(cfg.data)[1][: cfg.max_scenes or None]), unit="scene", desc="echop dagger")
+    bar = tqdm(total=len(scenes_to_drive(cfg)[1]), unit="scene", desc="echop dagger")
     summary = dagger(cfg, progress=lambda s: (bar.update(1), bar.set_postfix_str(f"{s['dagger_of']} {s['family']}")))
     bar.close()
     print(f"{args.out}: {summary_line(summary)} ({summary['seconds']:.0f} s); build its infos with "

@@ -90,7 +90,7 @@ def ensure_dagger(cfg, log=print) -> Path:
 
     from tqdm import tqdm
 
-    from .closed_loop.dagger import base_scenes, dagger, settings, summary_line
+    from .closed_loop.dagger import dagger, scenes_to_drive, settings, summary_line
 
     root = Path(cfg.out)
     meta = read_json(root / "echop_synth.json") if (root / "echop_synth.json").is_file() else None
@@ -99,7 +99,7 @@ def ensure_dagger(cfg, log=print) -> Path:
         return root
     if meta is None and root.exists() and any(root.iterdir()):
         raise InputError(f"{root} is not empty and holds no echop dataset (no echop_synth.json); it will not be overwritten")
-    with tqdm(total=len(base_scenes(cfg.data)[1][: cfg.max_scenes or None]), unit="scene", desc="[dagger]") as bar:
+    with tqdm(total=len(scenes_to_drive(cfg)[1]), unit="scene", desc="[dagger]") as bar:
         summary = dagger(replace(cfg, overwrite=True), progress=lambda s: bar.update(1))
     log(f"[dagger] {root}: {summary_line(summary)} ({summary['seconds']:.0f} s)")
     return root

@@ -10,7 +10,7 @@ import pytest
 
 from echop import cli
 from echop.closed_loop.agents import ConstantVelocityPolicy, ExpertPolicy
-from echop.closed_loop.dagger import DaggerConfig, DaggerJob, dagger, drive_scene, expert_branch
+from echop.closed_loop.dagger import DaggerConfig, DaggerError, DaggerJob, dagger, drive_scene, expert_branch
 from echop.closed_loop.routes import SEED_BASE, Route
 from echop.closed_loop.sim import Episode
 from echop.config import load
@@ -47,7 +47,7 @@ def test_the_branch_is_the_experts_own_drive_and_leaves_the_world_as_it_was():
 def test_a_learner_off_the_lane_is_labelled_with_the_way_back():
     """Constant velocity from a start 1 m beside the lane does not steer back; every label does."""
     job = DaggerJob(0, "scene-9000", "highway", 1, "", *SMALL, num_keyframes=6, traffic=0.5, sim_seed=SEED_BASE + 9002,
-                    of="dg", takeover_m=5.0)
+                    of="dg", dagger=DaggerConfig(checkpoint="", data="", out="", takeover_m=5.0))
 
     class Offset(ConstantVelocityPolicy):  # starts the drive 1 m to the left
         def reset(self, ep):
@@ -68,7 +68,7 @@ def test_a_learner_off_the_lane_is_labelled_with_the_way_back():
         logged = abs(path.project(log.ego_pos[min(tick + 30, log.num_steps - 1)])[1])
         label = abs(path.project(fut[-1, :2])[1])
         assert now > 0.5 and logged > 0.5 and label < 0.6 * now, (k, now, logged, label)
-    safe, counts = drive_scene(replace(job, takeover_m=0.5), Offset(pid_frame="vehicle"))  # the safety driver
+    safe, counts = drive_scene(replace(job, dagger=replace(job.dagger, takeover_m=0.5)), Offset(pid_frame="vehicle"))  # the safety driver
     assert counts["takeovers"] == 1 and counts["expert_ticks"] > 0 and abs(path.project(safe.ego_pos[-1])[1]) < 0.3
 
 
@@ -127,5 +127,5 @@ def test_dagger_needs_a_dataset_of_echop_synth(checkpoint, tmp_path, capsys):
     (tmp_path / "data").mkdir()
     assert cli.main(["dagger", "--checkpoint", checkpoint, "--data", str(tmp_path / "data"), "--out", str(tmp_path / "o")]) == 2
     assert "echop_synth.json" in capsys.readouterr().err
-    with pytest.raises(Exception, match="does not exist"):
+    with pytest.raises(DaggerError, match="does not exist"):
         dagger(DaggerConfig(checkpoint=str(tmp_path / "none.pt"), data=str(tmp_path / "data"), out=str(tmp_path / "o")))

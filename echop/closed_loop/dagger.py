@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import copy
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -66,16 +66,11 @@ class DaggerConfig:
 
 @dataclass
 class DaggerJob(SceneJob):
-    """A scene of the base dataset to drive again: its simulation seed and the learner's settings."""
+    """A scene of the base dataset to drive again: its simulation seed, its name there and the run's settings."""
 
     sim_seed: int = 0
     of: str = ""  # the base scene's name
-    checkpoint: str = ""
-    weights: str = "ema"
-    beta: float = 0.0
-    takeover_m: float = 1.5
-    pid_frame: str = "vehicle"
-    mix_seed: int = 0
+    dagger: DaggerConfig | None = None
 
 
 def base_scenes(data: str) -> tuple[dict, list[dict]]:
@@ -95,6 +90,12 @@ def base_scenes(data: str) -> tuple[dict, list[dict]]:
     if not scenes:
         raise DaggerError(f"{path}: the dataset has no training scenes to drive")
     return record, scenes
+
+
+def scenes_to_drive(cfg: DaggerConfig) -> tuple[dict, list[dict]]:
+    """The base dataset's record and the training scenes this run drives (``max_scenes`` of them)."""
+    record, scenes = base_scenes(cfg.data)
+    return record, scenes[: cfg.max_scenes or None]
 
 
 def validate(cfg: DaggerConfig) -> None:
@@ -120,8 +121,7 @@ def validate(cfg: DaggerConfig) -> None:
 def dagger(cfg: DaggerConfig, progress=None) -> dict:
     """Drive the learner on the base dataset's training scenes and write the labelled drives as a dataset."""
     validate(cfg)
-    record, scenes = base_scenes(cfg.data)
-    scenes = scenes[: cfg.max_scenes or None]
+    record, scenes = scenes_to_drive(cfg)
     if cfg.first_scene + len(scenes) > 10000:
         raise DaggerError(f"--first-scene {cfg.first_scene}: {len(scenes)} scenes would pass scene-9999; choose a lower one")
     base = record["config"]
@@ -129,11 +129,11 @@ def dagger(cfg: DaggerConfig, progress=None) -> dict:
                         width=int(base["width"]), height=int(base["height"]), version=record["version"],
                         traffic=float(base.get("traffic", 1.0)), workers=cfg.workers, overwrite=cfg.overwrite)
 
+    run = replace(cfg, checkpoint=str(Path(cfg.checkpoint).resolve()))  # for the worker processes
+
     def jobs(root: str) -> list[DaggerJob]:
-        return [DaggerJob(i, f"scene-{cfg.first_scene + i:04d}", s["family"], int(s["seed"]) // 1000, root, synth.width, synth.height,
-                          synth.keyframes, synth.traffic, sim_seed=int(s["seed"]), of=s["name"],
-                          checkpoint=str(Path(cfg.checkpoint).resolve()), weights=cfg.weights, beta=cfg.beta,
-                          takeover_m=cfg.takeover_m, pid_frame=cfg.pid_frame, mix_seed=cfg.seed)
+        return [DaggerJob(i, f"scene-{cfg.first_scene + i:04d}", s["family"], int(s["seed"]) // 1000, root, synth.width,
+                          synth.height, synth.keyframes, synth.traffic, sim_seed=int(s["seed"]), of=s["name"], dagger=run)
                 for i, s in enumerate(scenes)]
 
     return write_dataset(synth, jobs, run_scene, lambda i: False, progress, record={"dagger": settings(cfg)})
@@ -152,16 +152,16 @@ def settings(cfg: DaggerConfig) -> dict:
 _POLICY: dict = {}
 
 
-def _learner(job: DaggerJob):
+def _learner(cfg: DaggerConfig):
     """The learner's policy, loaded once per process."""
-    key = (job.checkpoint, job.weights, job.pid_frame)
+    key = (cfg.checkpoint, cfg.weights, cfg.pid_frame)
     if key not in _POLICY:
         from ..checkpoint import load_model
         from .agents import ModelPolicy
 
-        model, mcfg = load_model(job.checkpoint, job.weights)
+        model, mcfg = load_model(cfg.checkpoint, cfg.weights)
         _POLICY.clear()
-        _POLICY[key] = ModelPolicy(model, mcfg, "learner", pid_frame=job.pid_frame)
+        _POLICY[key] = ModelPolicy(model, mcfg, "learner", pid_frame=cfg.pid_frame)
     return _POLICY[key]
 
 
@@ -177,18 +177,12 @@ def run_scene(job: DaggerJob) -> SceneRecords:
     torch.set_num_threads(1)
     try:
         with threadpool_limits(1):
-            log, counts = drive_scene(job, _learner(job))
+            log, counts = drive_scene(job, _learner(job.dagger))
     finally:
         torch.set_num_threads(threads)
     records = write_scene(place(job, log.variant), log)
     records.stats.update(dagger_of=job.of, dagger=counts)
     return records
-
-
-def lateral_offset(ep: Episode) -> float:
-    """[m] the ego's distance from the route's centre line."""
-    done = ep.rc.index
-    return abs(ep.path.project(ep.ego.position, window=(ep.s0 + done - 10, ep.s0 + done + 40))[1])
 
 
 def drive_scene(job: DaggerJob, learner) -> tuple[SceneLog, dict]:
@@ -199,7 +193,8 @@ def drive_scene(job: DaggerJob, learner) -> tuple[SceneLog, dict]:
     learner.reset(ep)
     expert = ExpertPolicy()
     expert.reset(ep)
-    rng = np.random.default_rng([job.mix_seed, job.index, 13])
+    cfg = job.dagger
+    rng = np.random.default_rng([cfg.seed, job.index, 13])
     n_steps = int(round(scene_duration(job.num_keyframes) * SIM_HZ)) + 1
     key_ticks = {int(round((WARMUP + k * KEYFRAME_DT) * SIM_HZ)): k for k in range(job.num_keyframes)}
     recorder, futures, actions = AgentRecorder(), {}, []
@@ -214,14 +209,15 @@ def drive_scene(job: DaggerJob, learner) -> tuple[SceneLog, dict]:
         expert_action = expert.act(ep)  # every tick, so that the expert's own state follows the drive
         learner_action = learner.act(ep)
         if tick % KEYFRAME_TICKS == 0:
-            mixed = bool(rng.random() < job.beta)
-        off = lateral_offset(ep)
-        if not safety and off > job.takeover_m:
+            mixed = bool(rng.random() < cfg.beta)
+        off = abs(ep.route_offset())
+        if not safety and off > cfg.takeover_m:
             safety, counts["takeovers"] = True, counts["takeovers"] + 1
         elif safety and off < TAKEOVER_BACK_M:
             safety = False
-        action = expert_action if mixed or safety else learner_action
-        counts["expert_ticks" if mixed or safety else "learner_ticks"] += 1
+        expert_drives = mixed or safety
+        action = expert_action if expert_drives else learner_action
+        counts["expert_ticks" if expert_drives else "learner_ticks"] += 1
         actions.append(action)
         ep.step(action)
         offroad += off_road(ep.ego, ep.drivable, ep.drivable_area)

@@ -150,6 +150,12 @@ class Episode:
         s, _, _ = self.path.project(self.ego.position, window=(self.s0 + done - 10, self.s0 + done + 40))
         return s - self.s0
 
+    def route_offset(self) -> float:
+        """[m] the ego centre's signed lateral distance from the route's centre line (``Path.project``), searched
+        near the route's completed length."""
+        done = self.rc.index
+        return self.path.project(self.ego.position, window=(self.s0 + done - 10, self.s0 + done + 40))[1]
+
     def horizon_point(self, seconds: float = 3.0, minimum: float = 3.0) -> np.ndarray:
         """The world point of the route that the ego reaches in ``seconds`` at its current speed."""
         s = self.s0 + self.route_s() + max(self.ego.speed * seconds, minimum)
@@ -252,7 +258,7 @@ class Episode:
         if self.rc.percentage >= 100.0:
             self.status = "Completed"
             return
-        _, r, _ = self.path.project(ego.position, window=(self.s0 + self.rc.index - 10, self.s0 + self.rc.index + 40))
+        r = self.route_offset()
         if abs(r) > self.route.deviation_m:
             self.status = "Failed - Agent deviated from the route"
             self.infractions["route_dev"].append(f"{abs(r):.1f} m from the route at t={t:.1f} s")
