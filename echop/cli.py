@@ -29,7 +29,7 @@ def _synth(args: argparse.Namespace) -> int:
                       width=args.image_size[0], height=args.image_size[1],
                       families=tuple(f.strip() for f in args.families.split(",") if f.strip()),
                       version=args.version, workers=args.workers, overwrite=args.overwrite, traffic=args.traffic,
-                      recovery_every=args.recovery_every)
+                      recovery_every=args.recovery_every, signals=args.signals)
     validate(cfg)  # before the progress bar, so a bad argument prints only its message
     bar = tqdm(total=total_scenes(cfg), unit="scene", desc="echop synth")
     summary = generate(cfg, progress=lambda s: (bar.update(1), bar.set_postfix_str(f"{s['name']} {s['family']}")))
@@ -242,6 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--recovery-every", type=float, default=0.0, metavar="SECONDS",
                    help="recovery data: add a twin of each training scene whose expert is disturbed off the lane "
                         "centre about this often (0: none; 3-60 s)")
+    p.add_argument("--signals", type=float, default=0.0, metavar="SHARE",
+                   help="the share of intersection scenes with traffic lights or stop signs, half each (0-1; 0: none)")
     p.add_argument("--workers", type=int, default=2, help="worker processes (the output does not depend on it)")
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
     p.set_defaults(func=_synth)
@@ -354,7 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("drive", help="closed loop on the synthetic world's simulator: Bench2Drive's PID, route planner "
                                      "and metrics (DS, SR, efficiency, comfort, abilities)")
-    p.add_argument("--routes", default="v2", help="route set: v2 (48 routes; the default), v1 (v2 before three routes were replaced), dev (8), demo (4), or a .json file")
+    p.add_argument("--routes", default="v3", help="route set: v3 (60 routes, 12 of them with traffic lights or stop signs; the default), v2 (v3 without those), v1 (v2 before three routes were replaced), dev (8), demo (4), or a .json file")
     p.add_argument("--checkpoint", action="append", help="NAME=PATH of a checkpoint (or .safetensors) to drive; repeatable")
     p.add_argument("--references", default="expert,constant velocity",
                    help="comma-separated reference policies: expert, constant velocity ('' for none)")

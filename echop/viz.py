@@ -1,6 +1,7 @@
 """Figures: the BEV view of the paper's Fig. 3 and a camera mosaic with the plan projected into the images.
 
-BEV (current LiDAR frame, x right, y forward): map vectors from the dataset's map, the ego in green,
+BEV (current LiDAR frame, x right, y forward): map vectors from the dataset's map (stop lines thick, in
+their light's state at the keyframe: red, amber, green; dark red for a stop sign), the ego in green,
 other agents as red boxes, the GT trajectory (black, dashed), the planned one (blue) and optionally a
 second model's (orange), and the command. Camera mosaic: the six images with the planned waypoints
 projected onto the ground (z = ground height in the LiDAR frame) with each camera's ``lidar2img``.
@@ -25,6 +26,7 @@ from .labels import COMMANDS  # noqa: E402
 
 TRAJ_BGR = (255, 0, 255)  # magenta: not used by the synthetic world's palette for roads
 MAP_COLOURS = {"divider": "#e08f00", "ped_crossing": "#2b8cbe", "boundary": "#555555"}
+SIGNAL_COLOURS = {"red": "#e41a1c", "yellow": "#ffbf00", "green": "#2ca02c", "stop": "#8b0000", "unknown": "#999999"}
 
 
 def _box(x, y, w, l, yaw):
@@ -38,6 +40,9 @@ def bev_figure(info: dict, plan: np.ndarray, path, second: np.ndarray | None = N
     """``plan`` / ``second``: cumulative positions [6, 2] in the LiDAR frame; ``path``: a file name or a binary file."""
     fig, ax = plt.subplots(figsize=(4, 7), dpi=100)
     for vec in info.get("map_vectors", []):
+        if vec["cls_name"] == "stop_line":  # a stop line in its light's state (dark red: a stop sign)
+            ax.plot(vec["pts"][:, 0], vec["pts"][:, 1], color=SIGNAL_COLOURS[vec["state"]], lw=4, solid_capstyle="butt")
+            continue
         ax.plot(vec["pts"][:, 0], vec["pts"][:, 1], color=MAP_COLOURS.get(vec["cls_name"], "grey"), lw=1)
     ego = _box(0.0, 0.5, EGO_WIDTH, EGO_LENGTH, np.pi / 2)
     ax.fill(ego[:, 0], ego[:, 1], color="#2ca02c")

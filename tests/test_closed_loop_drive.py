@@ -39,7 +39,7 @@ def test_route_sets_are_versioned_disjoint_from_training_seeds_and_validated(tmp
     assert {a.route_id: b.route_id for a, b in replaced} == V2_REPLACED
     assert all(a.family == b.family and a.traffic == b.traffic for a, b in replaced)
     assert not {r.seed for r in v1} & {b.seed for _, b in replaced}  # new scenarios, not renamed ones
-    assert DriveConfig().routes == "v2" and digest(v1) != digest(v2)
+    assert digest(v1) != digest(v2)
     # dev and demo: the first routes of each family of v2, merge-12 in merge-00's place
     assert [r.route_id for r in load_route_set("dev")[1]] == [
         "intersection-00", "intersection-01", "roundabout-00", "roundabout-01", "highway-00", "highway-01", "merge-12",

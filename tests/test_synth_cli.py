@@ -44,6 +44,8 @@ def test_bad_arguments(tmp_path, capsys):
     assert code == 2 and "unknown scenario family parkinglot" in err and not out.exists()
     code, err = _run(capsys, "--out", str(out), "--scenes", "1", "--recovery-every", "1")
     assert code == 2 and "--recovery-every must be 0" in err and not out.exists()
+    code, err = _run(capsys, "--out", str(out), "--scenes", "1", "--signals", "1.5")
+    assert code == 2 and "--signals must be a share between 0 and 1" in err and not out.exists()
     code, err = _run(capsys, "--out", "/proc/echop-synth-test", "--scenes", "1")
     assert code == 2 and "cannot write in /proc" in err
     a_file = tmp_path / "file"

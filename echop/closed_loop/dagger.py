@@ -31,6 +31,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..synth.generate import SynthConfig, place, scene_duration, write_dataset
+from ..synth.signals import regulate
 from ..synth.simulate import SIM_HZ, AgentRecorder, SceneLog, clamp_speeds, observe_yaw_rates, off_road, remove_wrecks
 from ..synth.writer import KEYFRAME_DT, WARMUP, SceneJob, SceneRecords, write_scene
 from .agents import KEYFRAME_TICKS, ExpertPolicy
@@ -133,7 +134,8 @@ def dagger(cfg: DaggerConfig, progress=None) -> dict:
 
     def jobs(root: str) -> list[DaggerJob]:
         return [DaggerJob(i, f"scene-{cfg.first_scene + i:04d}", s["family"], int(s["seed"]) // 1000, root, synth.width,
-                          synth.height, synth.keyframes, synth.traffic, sim_seed=int(s["seed"]), of=s["name"], dagger=run)
+                          synth.height, synth.keyframes, synth.traffic, control=s.get("control", "priority"), sim_seed=int(s["seed"]),
+                          of=s["name"], dagger=run)
                 for i, s in enumerate(scenes)]
 
     return write_dataset(synth, jobs, run_scene, lambda i: False, progress, record={"dagger": settings(cfg)})
@@ -188,7 +190,8 @@ def run_scene(job: DaggerJob) -> SceneRecords:
 def drive_scene(job: DaggerJob, learner) -> tuple[SceneLog, dict]:
     """The learner's drive of the job's world (``SceneLog``, with the expert's future at every keyframe) and
     how many ticks each driver had."""
-    route = Route(job.of, job.family, job.sim_seed, job.traffic, max_length=1e6, blocked_s=1e9, deviation_m=1e9)
+    route = Route(job.of, job.family, job.sim_seed, job.traffic, max_length=1e6, blocked_s=1e9, deviation_m=1e9,
+                  control=job.control)
     ep = Episode(route, render_size=(job.width, job.height))
     learner.reset(ep)
     expert = ExpertPolicy()
@@ -227,7 +230,7 @@ def drive_scene(job: DaggerJob, learner) -> tuple[SceneLog, dict]:
     log = SceneLog(ep.world.family, ep.world.variant, job.sim_seed, TICK, np.array(lg["pos"]), np.unwrap(lg["heading"]),
                    np.array(lg["speed"]), np.array([a["acceleration"] for a in actions]),
                    np.array([a["steering"] for a in actions]), recorder.agents, ep.rc.index, ep.world.goal_distance,
-                   False, offroad, ep.geometry, expert_futures=futures)
+                   False, offroad, ep.geometry, expert_futures=futures, controls=ep.world.controls)
     return log, counts
 
 
@@ -250,6 +253,7 @@ def expert_branch(ep: Episode, expert: ExpertPolicy) -> np.ndarray:
         remove_wrecks(road, wrecks, t)
         observe_yaw_rates(road, TICK)
         road.act()
+        regulate(road, t, ego)
         ego.act({"acceleration": float(action["acceleration"]), "steering": float(action["steering"])})
         road.step(TICK)
         clamp_speeds(road)

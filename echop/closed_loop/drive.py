@@ -27,14 +27,14 @@ from ..labels import COMMANDS
 from .agents import KEYFRAME_TICKS, ConstantVelocityPolicy, ExpertPolicy, ModelPolicy, WaypointPolicy
 from .metrics import ABILITIES, aggregate, outside_share
 from .route import COMMAND_MAPPINGS
-from .routes import digest, load_route_set
+from .routes import VERSION, digest, load_route_set
 from .sim import Episode, RouteBuildError
 from .video import frame, save_gif
 
 
 @dataclass
 class DriveConfig:
-    routes: str = "v2"
+    routes: str = VERSION
     out: str = "runs/drive"
     checkpoints: dict[str, str] = field(default_factory=dict)  # planner name -> checkpoint or .safetensors
     references: tuple[str, ...] = ("expert", "constant velocity")

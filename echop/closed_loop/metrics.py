@@ -53,6 +53,61 @@ class RouteCompletion:
         return pct
 
 
+class TrafficRuleMonitor:
+    """Bench2Drive's two sign criteria on one ego at a junction's controls (``echop.synth.signals``), world frame.
+
+    * ``red_light`` (``RunningRedLightTest``): a point near the ego's rear (``signals.TAIL`` x its length
+      behind the front; CARLA: 0.8 x the half length behind the centre) crosses the stop line of its approach,
+      heading along it, while that light is red.
+    * ``stop_infraction`` (``RunningStopTest``): the front crosses a stop sign's line without the ego having
+      been below 0.1 m/s with its front within 4 m before the line (and within the lane).
+
+    Each counts once per light or sign."""
+
+    def __init__(self, controls):
+        self.controls = controls
+        self.stopped: set[int] = set()
+        self.counted: set[int] = set()
+        self.red_light: list[str] = []
+        self.stop_infraction: list[str] = []
+
+    def update(self, t: float, before: np.ndarray, after: np.ndarray, heading: float, speed: float, length: float) -> None:
+        """One tick: the ego's box centre moved from ``before`` to ``after`` [2] (world) and now has ``heading``
+        and ``speed``; ``t`` [s] is the time of the tick's end."""
+        if self.controls is None:
+            return
+        from ..synth.signals import STOP_ZONE, STOPPED, TAIL
+
+        fwd = np.array([np.cos(heading), np.sin(heading)])
+        for s in self.controls.signals:
+            if s.id in self.counted or float(fwd @ s.forward) <= 0.0:
+                continue
+            front_before, front_after = before + fwd * length / 2, after + fwd * length / 2
+            half = float(np.linalg.norm(s.line[1] - s.line[0])) / 2
+            if s.kind == "stop_sign":
+                gap = float((s.centre - front_after) @ s.forward)
+                if speed < STOPPED and 0.0 <= gap <= STOP_ZONE and abs(float((front_after - s.centre) @ s.right)) <= half:
+                    self.stopped.add(s.id)
+                if _crosses(front_before, front_after, *s.line) and s.id not in self.stopped:
+                    self.counted.add(s.id)
+                    self.stop_infraction.append(f"stop sign {s.id} passed without a stop at t={t:.1f} s")
+            else:
+                rear = fwd * (length / 2 - TAIL * length)
+                if self.controls.state(s, t)[0] == "red" and _crosses(before + rear, after + rear, *s.line):
+                    self.counted.add(s.id)
+                    self.red_light.append(f"light {s.id} run at red at t={t:.1f} s, {speed:.1f} m/s")
+
+
+def _crosses(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether the segment p0 -> p1 crosses the segment a - b (touching p1 counts, touching p0 does not)."""
+    def side(u, v, w):
+        return (v[0] - u[0]) * (w[1] - u[1]) - (v[1] - u[1]) * (w[0] - u[0])
+
+    d0, d1 = side(a, b, p0), side(a, b, p1)
+    e0, e1 = side(p0, p1, a), side(p0, p1, b)
+    return d0 != 0 and d0 * d1 <= 0 and e0 * e1 <= 0
+
+
 class CollisionLog:
     """Collisions as Bench2Drive counts them: per actor once within 5 s, once per 5 m, not while stopped."""
 

@@ -5,15 +5,19 @@ makes it a closed-loop test: a length along the expert's route, a time limit, an
 and the Bench2Drive abilities it exercises. Seeds start at ``SEED_BASE``, above every seed ``echop synth``
 can use (scene seeds are below 2^30 x 1000 + 8), so no route is a training scene.
 
-* ``v2`` (the default): ``v1`` with the three routes on which the privileged expert fails replaced (``V2_REPLACED``),
+* ``v3`` (the default): ``v2`` plus 12 intersection routes with a junction control (``echop.synth.signals``),
+  6 with traffic lights and 6 with a two-way stop on the ego's road, which carry Bench2Drive's Traffic_Signs
+  ability (``signal_route``; candidates on which the expert fails are listed in ``V3_SKIPPED`` and left out).
+  The expert succeeds on all 60 (``tests/test_signals.py`` drives two of the new ones).
+* ``v2``: ``v1`` with the three routes on which the privileged expert fails replaced (``V2_REPLACED``),
   each by a new seed of its family and traffic on which the expert completes without an infraction: the expert
   succeeds on all 48 (``tests/test_closed_loop_drive.py`` drives the replacements, ``echop drive --routes v2
   --references expert`` all of them).
 * ``v1``: 48 routes, 12 per family; half of the highway routes have a lead vehicle that brakes hard. The expert
   fails 3: highway-env's traffic jams the junction for good in ``intersection-03`` and ``intersection-06`` (the
   expert is blocked), and in ``merge-00`` an NPC in the lane beside the ego changes lanes into it.
-* ``dev``: the first 2 routes of each family of ``v2`` (8 routes).
-* ``demo``: the first route of each family of ``v2`` (4 routes).
+* ``dev``: the first 2 routes of each family of the default set (8 routes; the same in ``v2`` and ``v3``).
+* ``demo``: the first route of each family of the default set (4 routes; the same in ``v2`` and ``v3``).
 
 A JSON file with a list of route objects (the fields of ``Route``) is a route set too.
 """
@@ -27,8 +31,9 @@ from pathlib import Path
 
 from ..errors import InputError
 from ..synth.scenarios import FAMILIES
+from ..synth.signals import CONTROLS
 
-VERSION = "v2"  # the default route set
+VERSION = "v3"  # the default route set
 SEED_BASE = 10**13  # > any echop synth scene seed (< 2^30 * 1000 + MAX_ATTEMPTS)
 PER_FAMILY = 12
 MAX_LENGTH = {"intersection": 130.0, "roundabout": 160.0, "highway": 160.0, "merge": 160.0}  # [m]
@@ -54,6 +59,7 @@ class Route:
     event_time: float = 4.0  # [s]
     blocked_s: float = 20.0  # [s] stopped this long ends the route (Bench2Drive: 60 s on longer routes)
     deviation_m: float = 30.0  # [m] this far from the route ends it
+    control: str = "priority"  # an intersection's traffic lights or stop signs (``echop.synth.signals``)
 
     def time_limit(self, length: float) -> float:
         """[s] 20 s plus the route at 3 m/s (Bench2Drive: 4000 ticks = 200 s for ~100 m routes)."""
@@ -65,6 +71,8 @@ class Route:
             out.append("Emergency_Brake")
         if turn == "left" and self.family == "intersection":
             out.append("Give_Way")  # an unprotected left turn yields to oncoming traffic
+        if self.control != "priority":
+            out.append("Traffic_Signs")
         return out
 
 
@@ -92,13 +100,36 @@ def _v2() -> list[Route]:
     return [replaced(r) for r in _v1()]
 
 
+SIGNAL_ROUTES = 6  # v3's routes per junction control (lights, stop signs)
+# v3 candidates on which the privileged expert does not succeed, left out (each the next number is taken instead)
+V3_SKIPPED: dict[str, tuple[int, ...]] = {"lights": (), "stop": ()}
+
+
+def signal_route(control: str, k: int) -> Route:
+    """Candidate k of the intersection routes with ``control`` (lights or stop signs): seeds of their own,
+    the intersection family's traffic of k's parity."""
+    c = CONTROLS.index(control)  # 1, 2: above the four families' seed blocks
+    return Route(f"intersection-{control}-{k:02d}", "intersection", SEED_BASE + 1000 * (len(FAMILIES) - 1 + c) + k,
+                 traffic=TRAFFIC["intersection"][k % 2], max_length=MAX_LENGTH["intersection"], control=control)
+
+
+def _v3() -> list[Route]:
+    """v2 and, per control, the first ``SIGNAL_ROUTES`` candidates not in ``V3_SKIPPED``; the signal routes
+    follow v2's intersection routes, so that ``dev`` and ``demo`` (the first routes of each family) stay as they were."""
+    extra = {c: [k for k in range(SIGNAL_ROUTES + len(V3_SKIPPED[c])) if k not in V3_SKIPPED[c]] for c in CONTROLS[1:]}
+    routes = _v2()
+    last = max(i for i, r in enumerate(routes) if r.family == "intersection")
+    signal = [signal_route(c, k) for c in CONTROLS[1:] for k in extra[c]]
+    return routes[: last + 1] + signal + routes[last + 1 :]
+
+
 def _first(n: int) -> list[Route]:
     """The first n routes of each family of the default set."""
     routes = BUILTIN[VERSION]()
     return [r for family in FAMILIES for r in [q for q in routes if q.family == family][:n]]
 
 
-BUILTIN = {"v2": _v2, "v1": _v1, "dev": lambda: _first(2), "demo": lambda: _first(1)}
+BUILTIN = {"v3": _v3, "v2": _v2, "v1": _v1, "dev": lambda: _first(2), "demo": lambda: _first(1)}
 
 
 def validate_route(r: dict, where: str) -> Route:
@@ -113,6 +144,9 @@ def validate_route(r: dict, where: str) -> Route:
         raise RouteSetError(f"{where}: unknown family {r['family']!r}; choose from {', '.join(FAMILIES)}")
     if r.get("event", "none") not in EVENTS:
         raise RouteSetError(f"{where}: unknown event {r['event']!r}; choose from {', '.join(EVENTS)}")
+    control = r.get("control", "priority")
+    if control not in CONTROLS or (control != "priority" and r["family"] != "intersection"):
+        raise RouteSetError(f"{where}: control {control!r} is not one of {', '.join(CONTROLS)}, or not on an intersection route")
     if not isinstance(r["seed"], int) or r["seed"] < 0:
         raise RouteSetError(f"{where}: seed must be a non-negative integer (got {r['seed']!r})")
     for key, lo in (("traffic", 0.1), ("max_length", 20.0), ("blocked_s", 1.0), ("deviation_m", 1.0)):
@@ -144,5 +178,12 @@ def load_route_set(name: str) -> tuple[str, list[Route]]:
 
 
 def digest(routes: list[Route]) -> str:
-    """A hash of the route definitions, recorded with every result."""
-    return hashlib.sha256(json.dumps([asdict(r) for r in routes], sort_keys=True).encode()).hexdigest()[:16]
+    """A hash of the route definitions, recorded with every result. ``control`` joined the fields after ``v2``;
+    it enters the hash only where it is not the default, so the older sets keep their digests."""
+    def fields_of(r: Route) -> dict:
+        d = asdict(r)
+        if d["control"] == "priority":
+            del d["control"]
+        return d
+
+    return hashlib.sha256(json.dumps([fields_of(r) for r in routes], sort_keys=True).encode()).hexdigest()[:16]

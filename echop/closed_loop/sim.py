@@ -24,8 +24,9 @@ from ..synth.frames import LIDAR_CHANNEL, Tile, ego_pose_from_center, make_rig, 
 from ..synth.render import BoxState, CameraRenderer, make_style
 from ..synth.roadgeom import RoadGeometry
 from ..synth.scenarios import build_world
+from ..synth.signals import regulate
 from ..synth.simulate import SIM_HZ, clamp_speeds, observe_yaw_rates, remove_wrecks
-from .metrics import CollisionLog, RouteCompletion, comfort, efficiency_checkpoints, route_scores
+from .metrics import CollisionLog, RouteCompletion, TrafficRuleMonitor, comfort, efficiency_checkpoints, route_scores
 from .route import RoutePlanner, downsample, junction_options
 from .routes import Route
 
@@ -53,7 +54,7 @@ class Episode:
         heading unchanged (``benchmarks/recovery_test.py``)."""
         self.route = route
         try:
-            self.world = world = build_world(route.family, route.seed, route.traffic)
+            self.world = world = build_world(route.family, route.seed, route.traffic, route.control)
         except Exception as e:  # noqa: BLE001 - any failure of the scenario builder is this route's
             raise RouteBuildError(f"route {route.route_id} ({route.family}, seed {route.seed}) failed to build: {e}") from e
         self.road, self.ego = world.road, world.ego
@@ -79,11 +80,12 @@ class Episode:
         self.tile, self.location = placed.tile, placed.location
         rng = np.random.default_rng([route.seed, 7])
         self.rig = make_rig(*render_size, rng, jitter_deg=0.4, jitter_m=0.01)
-        self.renderer = CameraRenderer(self.geometry, self.tile.to_global, self.rig, make_style(rng))
+        self.renderer = CameraRenderer(self.geometry, self.tile.to_global, self.rig, make_style(rng), world.controls)
         self.drivable_area = self.geometry.drivable_area(margin=0.05)
         self.drivable = prep(self.drivable_area)
         self.rc = RouteCompletion(self.dense)
         self.collisions = CollisionLog()
+        self.signs = TrafficRuleMonitor(world.controls)
         self.tick, self.wreck_since, self.actors = 0, {}, 0
         self.time_limit = route.time_limit(self.length)
         self.log = {k: [] for k in ("pos", "heading", "speed", "accel", "steer", "progress", "traffic_speed")}
@@ -139,7 +141,7 @@ class Episode:
         boxes = self.boxes()
         out = {}
         for k, ch in enumerate(self.renderer.rig):
-            img, _ = self.renderer.render(ch, ego2g, boxes)
+            img, _ = self.renderer.render(ch, ego2g, boxes, self.t)
             out[ch] = self.renderer.finish(img, int(self.route.seed * 100003 + self.tick * 7 + k) % (1 << 31))
         return out
 
@@ -170,6 +172,7 @@ class Episode:
         remove_wrecks(road, self.wreck_since, t)
         observe_yaw_rates(road, TICK)
         road.act()
+        regulate(road, t, ego)
         self._event(t)
         ego.act({"acceleration": float(action["acceleration"]), "steering": float(action["steering"])})
         before = ego.position.copy()
@@ -177,6 +180,7 @@ class Episode:
         clamp_speeds(road)
         self.tick += 1
         self._collisions()
+        self.signs.update(self.t, before, ego.position, ego.heading, ego.speed, ego.LENGTH)
         moved = float(np.linalg.norm(ego.position - before))
         self.driven_m += moved
         if not self.drivable.contains(Point(*ego.position)):
@@ -283,7 +287,8 @@ class Episode:
     def record(self) -> dict:
         """The route's result, Bench2Drive's record layout plus echop's details."""
         infractions = {**self.collisions.infractions(), **self.infractions, "outside_route_lanes": [],
-                       "red_light": [], "stop_infraction": [], "scenario_timeouts": [],
+                       "red_light": list(self.signs.red_light), "stop_infraction": list(self.signs.stop_infraction),
+                       "scenario_timeouts": [],
                        "yield_emergency_vehicle_infractions": [], "min_speed_infractions": []}
         outside = self.outside_m / self.length
         if self.outside_m > 0:
@@ -295,7 +300,7 @@ class Episode:
         info = [self.metric_info[k] for k in sorted(self.metric_info)]
         arrays = {k: [m[k] for m in info] for k in ("acceleration", "angular_velocity", "forward_vector", "right_vector")}
         return {"route_id": self.route.route_id, "family": self.route.family, "seed": self.route.seed,
-                "traffic": self.route.traffic, "event": self.route.event, "event_fired": self.event_leader,
+                "traffic": self.route.traffic, "control": self.route.control, "event": self.route.event, "event_fired": self.event_leader,
                 "turn": self.turn, "abilities": self.route.abilities(self.turn), "status": self.status or "Failed - Simulation crashed",
                 "route_length": self.length, "driven_m": self.driven_m, "duration_s": self.t,
                 "infractions": infractions, "scores": route_scores(rc, infractions, outside), "outside_fraction": outside,

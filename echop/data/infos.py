@@ -93,10 +93,13 @@ class SceneLabels:
 
     * ``disturbed``: recovery-data disturbances, (start, end) timestamps [us] (``echop synth --recovery-every``);
     * ``expert``: DAgger scenes (``echop dagger``): sample timestamp [us] -> [6, 2] the LiDAR positions (global
-      xy) of the privileged expert driving on from that sample's state, the label in place of the logged drive."""
+      xy) of the privileged expert driving on from that sample's state, the label in place of the logged drive;
+    * ``signals``: junctions with lights or stop signs: sample token -> {map ``stop_line`` token: state}, the
+      state green / yellow / red for a light, stop for a stop sign."""
 
     disturbed: tuple[tuple[int, int], ...] = ()
     expert: dict[int, np.ndarray] = field(default_factory=dict)
+    signals: dict[str, dict[str, str]] = field(default_factory=dict)
 
 
 def ego_future(nusc, sample: dict, T_global_to_lidar: np.ndarray, labels: SceneLabels = SceneLabels()
@@ -300,9 +303,12 @@ def agent_labels(nusc, sample: dict, T_global_to_lidar: np.ndarray) -> dict[str,
 
 
 # --------------------------------------------------------------------------------------------- map vectors
-def map_vectors(nusc_map, lidar_to_global: np.ndarray, num_pts: int = 20) -> list[dict]:
+def map_vectors(nusc_map, lidar_to_global: np.ndarray, signal_states: dict[str, str] | None = None,
+                num_pts: int = 20) -> list[dict]:
     """Lane dividers, ped crossings and road boundaries inside VAD's 30 m x 60 m patch, in the lidar frame,
-    each resampled to ``num_pts`` points (for visualisation; spec section 3.8)."""
+    each resampled to ``num_pts`` points (for visualisation; spec section 3.8), and the stop lines (class
+    ``stop_line``, with the map's ``stop_line_type`` and the keyframe's ``state`` from ``signal_states``, the
+    stop line token -> state of a synthetic scene; ``unknown`` where the data has none, as on nuScenes)."""
     from shapely import affinity, ops
     from shapely.geometry import LineString, MultiLineString, MultiPolygon, Polygon, box
 
@@ -342,12 +348,18 @@ def map_vectors(nusc_map, lidar_to_global: np.ndarray, num_pts: int = 20) -> lis
                                                              + [LineString(r.coords) for p in union.geoms for r in p.interiors]
                                                              ).intersection(patch_g.buffer(-0.2)))]
     vectors = []
-    for cls, g in out:
+    stops = nusc_map.get_records_in_patch(bx, ["stop_line"], mode="intersect")["stop_line"]
+    for t in stops:
+        rec = nusc_map.get("stop_line", t)
+        extra = {"token": t, "stop_line_type": rec["stop_line_type"], "state": (signal_states or {}).get(t, "unknown")}
+        geom = nusc_map.extract_polygon(rec["polygon_token"]).intersection(patch_g)
+        out += [("stop_line", g, extra) for g in lines(geom)]
+    for cls, g, *extra in out:
         g = affinity.affine_transform(g, to_l)
         if g.length < 0.5:
             continue
         pts = np.array([g.interpolate(d).coords[0] for d in np.linspace(0, g.length, num_pts)], np.float32)
-        vectors.append({"cls_name": cls, "pts": pts})
+        vectors.append({"cls_name": cls, "pts": pts, **(extra[0] if extra else {})})
     return vectors
 
 
@@ -389,7 +401,9 @@ def scene_labels(dataroot: str) -> dict[str, SceneLabels]:
     def read(r):
         return {s["name"]: SceneLabels(tuple((int(d[0]), int(d[1])) for d in s.get("disturbances", [])),
                                        {int(t): np.asarray(p, np.float64).reshape(FUTURE_STEPS, 2)
-                                        for t, p in s.get("expert_futures", {}).items()})
+                                        for t, p in s.get("expert_futures", {}).items()},
+                                       {str(k): {str(a): str(b) for a, b in v.items()}
+                                        for k, v in s.get("signals", {}).get("states", {}).items()})
                 for s in r["scenes"]}
 
     return synth_record(dataroot, read) or {}
@@ -472,7 +486,7 @@ def _info(nusc, can, sample: dict, scene: dict, location: str, frame_idx: int, n
     }
     info.update(agent_labels(nusc, sample, g2l))
     if nusc_map is not None:
-        info["map_vectors"] = map_vectors(nusc_map, l2g)
+        info["map_vectors"] = map_vectors(nusc_map, l2g, labels.signals.get(sample["token"], {}))
     return info
 
 

@@ -24,6 +24,7 @@ from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
 from .roadgeom import RoadGeometry, wrap
+from .signals import STOP_ZONE, STOPPED
 
 A_MAX = 2.0  # comfortable acceleration [m/s^2]
 B_COMF = 3.0  # comfortable braking [m/s^2]
@@ -134,6 +135,8 @@ class Expert:
         self.last_lane_change = -1e9
         self.accel = 0.0
         self.offset = 0.0  # [m] lateral reference off the path (a recovery-data disturbance, simulate.py); 0: centred
+        self.stops_done: set[int] = set()  # the stop signs at which the ego has made its full stop
+        self.line_s: dict[int, float] = {}  # arc length of each stop line on the route
 
     @property
     def path(self) -> Path:
@@ -153,7 +156,7 @@ class Expert:
         elif self.lane_changes and t - self.last_lane_change > 5.0:
             self._consider_lane_change(t)
         steering = self._steering()
-        accel = self._acceleration()
+        accel = min(self._acceleration(), self._signal_limit(t))
         # Jerk limit for comfort (braking may always come in fast).
         accel = min(accel, self.accel + 0.4) if accel > self.accel else max(accel, self.accel - 3.0)
         if ego.speed + accel * 0.1 < 0:
@@ -200,6 +203,26 @@ class Expert:
             a = min(a, self._merge_gap_seeking())
         a = float(np.clip(a, -B_MAX, A_MAX))
         return self._conflict_free(a)
+
+    def _signal_limit(self, t: float) -> float:
+        """The acceleration cap of the junction's lights and stop signs on the route (``signals``; inf if none)."""
+        controls = getattr(self.ego.road, "traffic_controls", None)
+        if controls is None:
+            return float("inf")
+        ego = self.ego
+        s, _, _ = self.path.project(ego.position)
+        a = float("inf")
+        for sig in controls.signals:
+            if sig.lane not in self.plan:
+                continue
+            if sig.id not in self.line_s:
+                self.line_s[sig.id] = self.path.project(sig.centre)[0]
+            gap = self.line_s[sig.id] - s - ego.LENGTH / 2  # [m] front bumper to the line
+            if sig.kind == "stop_sign" and ego.speed < STOPPED and 0 <= gap <= STOP_ZONE:
+                self.stops_done.add(sig.id)
+            if controls.must_stop(sig, t, gap, ego.speed, ego.LENGTH, sig.id in self.stops_done):
+                a = min(a, controls.stop_acceleration(gap, ego.speed, A_MAX))
+        return a
 
     def _merge_gap_seeking(self) -> float:
         """On the on-ramp: slot in behind the main-road vehicle beside or just ahead of the ego (unless

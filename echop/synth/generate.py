@@ -60,6 +60,9 @@ class SynthConfig:
     # recovery data: each training scene gets a twin (the same world and seed) whose expert is disturbed about
     # every recovery_every seconds [s]; the twins are extra training scenes (0: none)
     recovery_every: float = 0.0
+    # the share of intersection scenes with traffic lights or stop signs (half each, ``signals``); 0 keeps
+    # every intersection under highway-env's priority rules, as datasets made before the signals were
+    signals: float = 0.0
     workers: int = 2
     overwrite: bool = False
 
@@ -89,6 +92,8 @@ def validate(cfg: SynthConfig) -> Path:
         raise SynthError(f"--traffic must be between 0.1 and 5 (got {cfg.traffic})")
     if cfg.recovery_every != 0 and not 3 <= cfg.recovery_every <= 60:
         raise SynthError(f"--recovery-every must be 0 (no disturbances) or between 3 and 60 s (got {cfg.recovery_every})")
+    if not 0 <= cfg.signals <= 1:
+        raise SynthError(f"--signals must be a share between 0 and 1 (got {cfg.signals})")
     if cfg.width < 16 or cfg.height < 16:
         raise SynthError(f"--image-size must be at least 16x16 (got {cfg.width}x{cfg.height})")
     unknown = [f for f in cfg.families if f not in FAMILIES]
@@ -144,7 +149,7 @@ def _run_scene(job: SceneJob) -> SceneRecords:
     rejected = []
     for attempt in range(MAX_ATTEMPTS):
         sub_seed = job.seed * 1000 + attempt
-        world = build_world(job.family, sub_seed, job.traffic)
+        world = build_world(job.family, sub_seed, job.traffic, job.control)
         disturbances = disturbance_schedule(np.random.default_rng([sub_seed, 11]), duration, job.recovery_every)
         log = simulate(world, sub_seed, duration, tuple(disturbances))
         if not log.ego_crashed:
@@ -219,11 +224,26 @@ def scene_jobs(cfg: SynthConfig, root: str) -> list[SceneJob]:
     train = [i for i in range(cfg.scenes) if not _is_val(i, cfg)] if cfg.recovery_every > 0 else []
     names = scene_names(cfg.scenes + len(train))
     seeds = [int(np.random.default_rng([cfg.seed, 2, i]).integers(1 << 30)) for i in range(cfg.scenes)]
-    jobs = [SceneJob(i, names[i], families[i], seeds[i], root, cfg.width, cfg.height, cfg.keyframes, cfg.traffic)
-            for i in range(cfg.scenes)]
+    controls = control_plan(cfg, families)
+    jobs = [SceneJob(i, names[i], families[i], seeds[i], root, cfg.width, cfg.height, cfg.keyframes, cfg.traffic,
+                     control=controls[i]) for i in range(cfg.scenes)]
     return jobs + [SceneJob(cfg.scenes + j, names[cfg.scenes + j], families[i], seeds[i], root, cfg.width, cfg.height,
-                            cfg.keyframes, cfg.traffic, recovery_every=cfg.recovery_every, twin_of=names[i])
+                            cfg.keyframes, cfg.traffic, recovery_every=cfg.recovery_every, twin_of=names[i],
+                            control=controls[i])
                    for j, i in enumerate(train)]
+
+
+def control_plan(cfg: SynthConfig, families: list[str]) -> list[str]:
+    """Each scene's junction control: of the intersection scenes, a seeded share ``cfg.signals`` gets lights
+    or stop signs (alternately, in a seeded order); the rest, and every other family, keep the priority rules.
+    Its own random stream: the family plan and the scene seeds do not depend on it."""
+    junctions = [i for i, f in enumerate(families) if f == "intersection"]
+    rng = np.random.default_rng([cfg.seed, 3])
+    chosen = sorted(rng.permutation(junctions)[: round(cfg.signals * len(junctions))].tolist()) if junctions else []
+    out = ["priority"] * len(families)
+    for k, i in enumerate(chosen):
+        out[i] = ("lights", "stop")[k % 2]
+    return out
 
 
 def _is_val(i: int, cfg: SynthConfig) -> bool:

@@ -4,15 +4,17 @@ Each location holds one family's road variants side by side (``Tile`` offsets), 
 frame, so every scene of that family drives on the same map, as in real nuScenes. Layers written:
 node/line/polygon, drivable_area, road_segment (junctions flagged ``is_intersection``), lane (+ its
 arcline paths and connectivity), lane_connector (the gap connectors), lane_divider / road_divider
-(classified by the direction of the lane across the line), ped_crossing. The remaining layers of the
-17 the devkit loads are present and empty.
+(classified by the direction of the lane across the line), ped_crossing, and at the junctions with
+lights or stop signs (``signals``) stop_line (``stop_line_type`` TRAFFIC_LIGHT or STOP_SIGN) and
+traffic_light (its line runs from the light head in the direction it faces, as the devkit draws it). The
+remaining layers of the 17 the devkit loads are present and empty.
 """
 
 from __future__ import annotations
 
 import functools
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -34,7 +36,7 @@ PRIOR_MASKS = {
 }
 MASK_RESOLUTION = 0.1  # [m/px], fixed by nuscenes.utils.map_mask.MapMask
 MARGIN = 60.0  # [m] empty border around each tile
-EMPTY_LAYERS = ("road_block", "walkway", "stop_line", "carpark_area", "traffic_light")
+EMPTY_LAYERS = ("road_block", "walkway", "carpark_area")
 
 
 @dataclass
@@ -46,6 +48,7 @@ class Placed:
     family: str
     geometry: RoadGeometry
     tile: Tile
+    signals: list = field(default_factory=list)  # signals.Signal of the tile's junction
 
 
 @functools.lru_cache(maxsize=1)
@@ -54,14 +57,14 @@ def layout() -> tuple[dict[str, Placed], dict[str, tuple[float, float]]]:
     placed: dict[str, Placed] = {}
     cursor = {loc: MARGIN for loc in PRIOR_MASKS}
     width = {loc: 2 * MARGIN for loc in PRIOR_MASKS}
-    for variant, (family, network, crossings) in variant_networks().items():
+    for variant, (family, network, crossings, signals) in variant_networks().items():
         geom = RoadGeometry(network, crossings, junction_edges(family, network))
         minx, miny, maxx, maxy = geom.bounds()
         loc = LOCATIONS[family]
         tile = Tile(ox=MARGIN - minx, oy=cursor[loc] + maxy)  # Y = oy - y spans [cursor, cursor + height]
         cursor[loc] += (maxy - miny) + 2 * MARGIN
         width[loc] = max(width[loc], maxx - minx + 2 * MARGIN)
-        placed[variant] = Placed(loc, variant, family, geom, tile)
+        placed[variant] = Placed(loc, variant, family, geom, tile, signals)
     canvas = {loc: (float(np.ceil(width[loc])), float(np.ceil(max(cursor[loc], 2 * MARGIN)))) for loc in PRIOR_MASKS}
     return placed, canvas
 
@@ -72,7 +75,8 @@ class _Layers:
     def __init__(self, location: str):
         self.loc = location
         self.d = {k: [] for k in ("node", "line", "polygon", "drivable_area", "road_segment", "lane", "ped_crossing",
-                                  "lane_connector", "road_divider", "lane_divider", *EMPTY_LAYERS)}
+                                  "lane_connector", "road_divider", "lane_divider", "stop_line", "traffic_light",
+                                  *EMPTY_LAYERS)}
         self.d["arcline_path_3"] = {}
         self.d["connectivity"] = {}
         self.n_nodes = 0
@@ -182,7 +186,38 @@ def map_expansion(location: str, placed: dict[str, Placed], canvas: tuple[float,
             q = Polygon(to_g(crossing))
             L.d["ped_crossing"].append({"token": token(location, p.variant, "ped_crossing", i),
                                         "polygon_token": L.polygon(q, f"{p.variant}/ped/{i}"), "road_segment_token": ""})
+        _signal_layers(L, p, seg_tok)
     return {"version": "1.3", "canvas_edge": list(canvas), **L.d}
+
+
+def _signal_layers(L: _Layers, p: Placed, seg_tok: dict) -> None:
+    """``stop_line`` and ``traffic_light`` records of a tile's signals (global frame)."""
+    from .signals import LAMP_STEP, light_heads
+
+    to_g = p.tile.to_global
+    for s in p.signals:
+        light_tokens = []
+        if s.kind == "traffic_light":
+            for h, (xy, z, facing) in enumerate(light_heads(s)):
+                t = token(L.loc, p.variant, "traffic_light", s.id, h)
+                a, b = to_g(np.array([xy, xy + 2.0 * facing]))
+                ltok, _ = L.line(np.array([a, b]), f"{p.variant}/traffic_light/{s.id}/{h}")
+                yaw = float(np.arctan2(b[1] - a[1], b[0] - a[0]))
+                items = [{"color": colour, "shape": "CIRCLE", "to_road_block_tokens": [],
+                          "rel_pos": {"tx": 0.0, "ty": 0.0, "tz": round(dz, 3), "rx": 0.0, "ry": 0.0, "rz": 0.0}}
+                         for colour, dz in (("RED", LAMP_STEP), ("YELLOW", 0.0), ("GREEN", -LAMP_STEP))]
+                L.d["traffic_light"].append({"token": t, "line_token": ltok, "traffic_light_type": "VERTICAL",
+                                             "from_road_block_token": "", "items": items,
+                                             "pose": {"tx": round(float(a[0]), 3), "ty": round(float(a[1]), 3),
+                                                      "tz": round(z, 3), "rx": 0.0, "ry": 0.0, "rz": round(yaw, 5)}})
+                light_tokens.append(t)
+        fwd = s.forward * 0.2
+        q = Polygon(to_g(np.array([s.line[0] - fwd, s.line[1] - fwd, s.line[1] + fwd, s.line[0] + fwd])))
+        L.d["stop_line"].append({"token": token(L.loc, p.variant, "stop_line", s.id),
+                                 "polygon_token": L.polygon(q, f"{p.variant}/stop_line/{s.id}"),
+                                 "stop_line_type": "TRAFFIC_LIGHT" if s.kind == "traffic_light" else "STOP_SIGN",
+                                 "ped_crossing_tokens": [], "traffic_light_tokens": light_tokens,
+                                 "road_block_token": "", "road_segment_token": seg_tok.get(s.lane[:2], "")})
 
 
 def write_maps(root: Path) -> dict[str, Placed]:

@@ -6,8 +6,9 @@ lights). A polygon is transformed with exactly the camera calibration written to
 ``calibrated_sensor.json``, clipped against the near plane (Sutherland-Hodgman), projected with the
 pinhole intrinsics and filled. Straight edges stay straight under a pinhole projection, so the result is
 exact for planar polygons. Occlusion is painter's order: sky and off-road ground, then road surfaces,
-then vehicles far to near (convex, non-intersecting boxes on flat ground, so this ordering is exact up
-to degenerate overlaps). A parallel instance-id buffer yields each box's visible fraction (nuScenes'
+then vehicles and the poles, light heads and stop signs of a junction's controls (``signals.parts``) far
+to near (convex, non-intersecting boxes on flat ground, so this ordering is exact up to degenerate
+overlaps). A light head shows its current state: the lit lamp bright, the others dark. A parallel instance-id buffer yields each box's visible fraction (nuScenes'
 ``visibility``).
 """
 
@@ -19,6 +20,7 @@ import cv2
 import numpy as np
 from shapely.geometry import Polygon, box
 
+from . import signals
 from .frames import Calibration
 from .roadgeom import RoadGeometry
 
@@ -86,8 +88,9 @@ def box_corners(center: np.ndarray, yaw: float, size: tuple[float, float, float]
     return np.concatenate([bottom, top])
 
 
-# Faces of a cuboid as corner indices (counter-clockwise seen from outside) and their names.
-FACES = {"front": (0, 1, 5, 4), "right": (1, 2, 6, 5), "rear": (2, 3, 7, 6), "left": (3, 0, 4, 7), "top": (4, 5, 6, 7)}
+# Faces of a cuboid as corner indices, counter-clockwise seen from outside (so that the cross product of the
+# first two edges is the outward normal), and their names. The side faces run (bottom a, bottom b, top b, top a).
+FACES = {"front": (1, 0, 4, 5), "right": (2, 1, 5, 6), "rear": (3, 2, 6, 7), "left": (0, 3, 7, 4), "top": (4, 7, 6, 5)}
 
 
 def clip_near(poly: np.ndarray, near: float = NEAR) -> np.ndarray:
@@ -108,16 +111,18 @@ def clip_near(poly: np.ndarray, near: float = NEAR) -> np.ndarray:
 class CameraRenderer:
     """Renders one scene's cameras. Static road polygons are prepared once per scene."""
 
-    def __init__(self, geometry: RoadGeometry, to_global, rig: dict[str, Calibration], style: Style):
+    def __init__(self, geometry: RoadGeometry, to_global, rig: dict[str, Calibration], style: Style,
+                 controls: signals.TrafficControls | None = None):
         self.rig = {k: v for k, v in rig.items() if v.intrinsic is not None}
         self.style = style
+        self.to_global, self.controls = to_global, controls
         tint = np.array(style.tint)
         self.tint = tint
         polys, colours = [], []
         for g in geometry.lanes.values():
             polys.append(to_global(np.concatenate([g.left, g.right[::-1]])))
             colours.append(style.asphalt)
-        for p in geometry.marking_polygons():
+        for p in geometry.marking_polygons() + signals.stop_line_polygons(controls):
             polys.append(to_global(p))
             colours.append(style.marking)
         # Split long polygons (a 1.4 km straight lane) so culling and clipping work on local pieces.
@@ -154,8 +159,10 @@ class CameraRenderer:
         f = 1 - np.exp(-dist / self.style.haze)
         return (1 - f) * colour + f * np.array(self.style.sky_horizon) * self.tint
 
-    def render(self, channel: str, ego_to_global: np.ndarray, boxes: list[BoxState]) -> tuple[np.ndarray, dict[int, float]]:
-        """One image (H x W x 3, BGR, uint8) and the visible fraction of every box that projects into it."""
+    def render(self, channel: str, ego_to_global: np.ndarray, boxes: list[BoxState],
+               time_s: float = 0.0) -> tuple[np.ndarray, dict[int, float]]:
+        """One image (H x W x 3, BGR, uint8) and the visible fraction of every box that projects into it;
+        ``time_s``: the simulation time of the junction's light states."""
         cal = self.rig[channel]
         K = cal.intrinsic
         cam_to_global = ego_to_global @ cal.sensor_to_ego()
@@ -195,10 +202,16 @@ class CameraRenderer:
         ids = np.zeros((H, W), np.uint16)
         hulls: dict[int, float] = {}
         image_box = box(0, 0, W, H)
-        for b in order:
-            corners = box_corners(b.center, b.yaw, b.size)
-            if np.linalg.norm(b.center - cam_pos) > FAR_CULL:
+        props = [self._prop(p) for p in signals.parts(self.controls, time_s)]
+        things = [(np.linalg.norm(b.center - cam_pos), b) for b in boxes] + \
+                 [(np.linalg.norm(p[0].center - cam_pos), p) for p in props]
+        for dist_b, b in sorted(things, key=lambda x: -x[0]):
+            if dist_b > FAR_CULL:
                 continue
+            prop = None
+            if isinstance(b, tuple):
+                b, prop = b[0], b
+            corners = box_corners(b.center, b.yaw, b.size)
             cc = corners @ R.T + t
             if cc[:, 2].max() < NEAR or _outside_frustum(cc, K, W, H):
                 continue
@@ -211,7 +224,15 @@ class CameraRenderer:
                     continue  # back face
                 normal /= np.linalg.norm(normal)
                 shade = self.style.ambient + (1 - self.style.ambient) * max(0.0, float(normal @ sun))
-                colour = tuple(float(c) for c in np.clip(self._fog(paint * shade * self.tint, np.linalg.norm(b.center - cam_pos)), 0, 255))
+                if prop is not None:  # a light head, a pole or a sign: its lamps and plates glow unshaded
+                    if not (prop[1] and name != "front"):  # a sign's plate is only its octagons
+                        draw(face @ R.T + t, tuple(float(c) for c in np.clip(self._fog(paint * shade * self.tint, dist_b), 0, 255)))
+                        draw(face @ R.T + t, 0, target=ids)
+                    for detail, dcol in (prop[2] if name == "front" else prop[3] if name == "rear" else []):
+                        draw(detail @ R.T + t, tuple(float(c) for c in np.clip(self._fog(np.array(dcol) * self.tint, dist_b), 0, 255)))
+                        draw(detail @ R.T + t, 0, target=ids)
+                    continue
+                colour = tuple(float(c) for c in np.clip(self._fog(paint * shade * self.tint, dist_b), 0, 255))
                 uv = draw(face @ R.T + t, colour)
                 if uv is None:
                     continue
@@ -225,6 +246,29 @@ class CameraRenderer:
         counts = np.bincount(ids.ravel(), minlength=max(hulls, default=0) + 1)
         visible = {i: min(1.0, counts[i] / a) if a > 1.0 else 0.0 for i, a in hulls.items()}
         return img, visible
+
+    def _prop(self, part: signals.Part) -> tuple[BoxState, bool, list, list]:
+        """A signal part as a box to draw (global), whether it is a sign's plate, and its front and back
+        details: (polygon [K, 3] global, BGR), lamps or octagons just off the face."""
+        centre, yaw, size = part.box(self.to_global)
+        b = BoxState(centre, yaw, size, part.colour, 0)
+        f, xy, (depth, width, _) = np.array([np.cos(yaw), np.sin(yaw)]), centre[:2], size
+        side = np.array([-f[1], f[0]])  # to the left, seen from behind the face
+
+        def plate(centre_z, half, n, sign, offset):
+            """A regular n-gon (n = 4: a square lamp) on the front (sign 1) or back (-1) face."""
+            a = np.pi / n + (np.arange(n) * 2 * np.pi / n) * sign
+            r = half / np.cos(np.pi / n)
+            u, v = r * np.cos(a), r * np.sin(a)
+            base = np.array([*(xy + sign * f * (depth / 2 + offset)), centre_z])
+            return base + u[:, None] * np.array([*side, 0.0]) * -sign + v[:, None] * np.array([0.0, 0.0, 1.0])
+
+        zc = (part.z0 + part.z1) / 2
+        if part.octagon:
+            half = width / 2
+            front = [(plate(zc, half, 8, 1, 0.01), signals.SIGN_WHITE), (plate(zc, 0.85 * half, 8, 1, 0.02), signals.SIGN_RED)]
+            return b, True, front, [(plate(zc, half, 8, -1, 0.01), signals.POLE_COLOUR)]
+        return b, False, [(plate(z, signals.LAMP / 2, 4, 1, 0.01), c) for z, c in part.lamps], []
 
     def finish(self, img: np.ndarray, seed: int) -> bytes:
         """Sensor noise and JPEG encoding (deterministic for a given ``seed``)."""

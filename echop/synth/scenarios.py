@@ -25,6 +25,7 @@ from highway_env.vehicle.objects import Obstacle
 
 from .expert import EgoVehicle
 from .frames import EGO_LENGTH, EGO_WIDTH
+from .signals import CONTROLS, junction_signals, make_controls
 
 FAMILIES = ("intersection", "roundabout", "highway", "merge")
 LOCATIONS = {  # one nuScenes location per family, so each location's map holds one family's variants
@@ -63,6 +64,11 @@ class World:
     ped_crossings: list[np.ndarray] = field(default_factory=list)
     junction_edges: set = field(default_factory=set)  # (from, to) of lanes inside the junction
     maintain: callable = None  # maintain(t): spawn / remove traffic once per simulated second
+
+    @property
+    def controls(self):
+        """The junction's ``signals.TrafficControls`` (None: highway-env's priority rules)."""
+        return getattr(self.road, "traffic_controls", None)
 
 
 def category_and_size(rng: np.random.Generator) -> tuple[str, tuple[float, float, float]]:
@@ -287,17 +293,27 @@ def merge(rng: np.random.Generator, traffic: float = 1.0) -> World:
 BUILDERS = {"intersection": intersection, "roundabout": roundabout, "highway": highway, "merge": merge}
 
 
-def variant_networks() -> dict[str, tuple[str, RoadNetwork, list[np.ndarray]]]:
-    """Every map tile: variant -> (family, road network, ped crossings), built without traffic."""
+def variant_networks() -> dict[str, tuple[str, RoadNetwork, list[np.ndarray], list]]:
+    """Every map tile: variant -> (family, road network, ped crossings, ``signals.Signal`` list), built
+    without traffic. The signalised and the stop-sign junction are tiles of their own, after the others,
+    so that the older tiles keep their places."""
     rng = np.random.default_rng(0)
     out = {}
     for family in ("intersection", "roundabout"):
         world = BUILDERS[family](rng)
-        out[world.variant] = (family, world.road.network, world.ped_crossings)
+        out[world.variant] = (family, world.road.network, world.ped_crossings, [])
     for lanes in HIGHWAY_VARIANTS:
-        out[f"highway-{lanes}"] = ("highway", highway_road(lanes), [])
-    out["merge"] = ("merge", merge_road()[0], [])
+        out[f"highway-{lanes}"] = ("highway", highway_road(lanes), [], [])
+    out["merge"] = ("merge", merge_road()[0], [], [])
+    _, network, crossings, _ = out["intersection"]
+    for control in CONTROLS[1:]:
+        out[junction_variant(control)] = ("intersection", network, crossings, junction_signals(network, control))
     return out
+
+
+def junction_variant(control: str) -> str:
+    """The map tile of an intersection with ``control``."""
+    return "intersection" if control == "priority" else f"intersection-{control}"
 
 
 RING_NODES = {"se", "ex", "ee", "nx", "ne", "wx", "we", "sx"}
@@ -313,9 +329,17 @@ def junction_edges(family: str, network: RoadNetwork) -> set[tuple[str, str]]:
     return set()
 
 
-def build_world(family: str, seed: int, traffic: float = 1.0) -> World:
-    """``traffic`` scales the family's traffic density (vehicle counts, spawn rates); 1 is the default mix."""
+def build_world(family: str, seed: int, traffic: float = 1.0, control: str = "priority") -> World:
+    """``traffic`` scales the family's traffic density (vehicle counts, spawn rates); 1 is the default mix.
+    ``control`` (intersections only) adds traffic lights or stop signs (``signals``); their timing comes
+    from a random stream of its own, so the road, the traffic and the route are those of ``priority``."""
     if family not in BUILDERS:
         raise ValueError(f"unknown scenario family {family!r}; choose from {', '.join(FAMILIES)}")
-    return BUILDERS[family](np.random.default_rng(seed), traffic)
+    if control not in CONTROLS or (control != "priority" and family != "intersection"):
+        raise ValueError(f"junction control {control!r} needs the intersection family and one of {', '.join(CONTROLS)}")
+    world = BUILDERS[family](np.random.default_rng(seed), traffic)
+    if control != "priority":
+        world.road.traffic_controls = make_controls(world.road.network, control, np.random.default_rng([seed, 17]))
+        world.variant = junction_variant(control)
+    return world
 

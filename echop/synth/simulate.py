@@ -24,6 +24,7 @@ from shapely.geometry import Polygon
 from shapely.prepared import prep
 
 from .expert import Expert
+from .signals import TrafficControls, regulate
 from .roadgeom import RoadGeometry
 from .scenarios import World
 
@@ -68,6 +69,7 @@ class SceneLog:
     # DAgger (``echop.closed_loop.dagger``): keyframe index -> [6, 3] the privileged expert's own drive from that
     # keyframe's state, box centre (world) and heading at +0.5 ... +3 s; the label in place of the logged future
     expert_futures: dict[int, np.ndarray] = field(default_factory=dict)
+    controls: TrafficControls | None = None  # the junction's lights or stop signs (``signals``)
 
     @property
     def num_steps(self) -> int:
@@ -204,6 +206,7 @@ def simulate(world: World, seed: int, duration: float, disturbances: tuple[Distu
         recorder.record(road, ego, step)  # the state at time t
         observe_yaw_rates(road, dt)
         road.act()
+        regulate(road, t, ego)
         expert.offset = sum(d.offset for d in disturbances if d.start <= t < d.end)
         action = expert.act(t)
         ego.act(action)
@@ -224,4 +227,5 @@ def simulate(world: World, seed: int, duration: float, disturbances: tuple[Distu
             break
     return SceneLog(world.family, world.variant, seed, dt, np.array(ego_log["pos"]), np.unwrap(ego_log["heading"]),
                     np.array(ego_log["speed"]), np.array(ego_log["accel"]), np.array(ego_log["steer"]), recorder.agents,
-                    progress, world.goal_distance, crashed, offroad, geometry, tuple(disturbances))
+                    progress, world.goal_distance, crashed, offroad, geometry, tuple(disturbances),
+                    controls=world.controls)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..data.infos import pose_message, steer_feedback, yaw_rotation
-from . import lidar
+from . import lidar, signals
 from .frames import CAMERA_CHANNELS, CAMERA_TIME_OFFSETS, LIDAR_CHANNEL, Tile, ego_pose_from_center, make_rig, \
     pose_matrix
 from .render import BoxState, CameraRenderer, make_style
@@ -74,6 +74,7 @@ class SceneJob:
     traffic: float = 1.0
     recovery_every: float = 0.0  # [s] between recovery-data disturbances (0: none; simulate.Disturbance)
     twin_of: str = ""  # recovery data: the undisturbed scene of the same world and seed
+    control: str = "priority"  # an intersection's lights or stop signs (``signals.CONTROLS``)
     location: str = ""
     tile: Tile | None = None
 
@@ -91,7 +92,7 @@ def write_scene(job: SceneJob, log: SceneLog) -> SceneRecords:
     rng = np.random.default_rng([job.seed, 7])
     tile = job.tile
     rig = make_rig(job.width, job.height, rng, jitter_deg=0.4, jitter_m=0.01)
-    renderer = CameraRenderer(log.geometry, tile.to_global, rig, make_style(rng))
+    renderer = CameraRenderer(log.geometry, tile.to_global, rig, make_style(rng), log.controls)
     directions = lidar.ray_directions()
     root = Path(job.root)
     t0_us = BASE_TIME_US + job.index * 3_600_000_000
@@ -127,6 +128,7 @@ def write_scene(job: SceneJob, log: SceneLog) -> SceneRecords:
                 out.append((a, np.array([*tile.to_global(c), a.size[2] / 2]), Tile.yaw(h), v))
         return out
 
+    poles = [p.box(tile.to_global) for p in signals.parts(log.controls, 0.0)]  # the LiDAR sees the signals' poles and heads
     key_times = [WARMUP + k * KEYFRAME_DT for k in range(job.num_keyframes)]
     sample_toks = [token(job.name, "sample", k) for k in range(job.num_keyframes)]
     sd_prev = {ch: "" for ch in CHANNELS}
@@ -144,7 +146,7 @@ def write_scene(job: SceneJob, log: SceneLog) -> SceneRecords:
         ids = {b[0].track_id for b in annotated}
         # LIDAR_TOP
         lidar2g = ego2g @ rig[LIDAR_CHANNEL].sensor_to_ego()
-        cloud, counts = lidar.scan(lidar2g, [(b[1], b[2], b[0].size) for b in annotated], rng, directions)
+        cloud, counts = lidar.scan(lidar2g, [(b[1], b[2], b[0].size) for b in annotated] + poles, rng, directions)
         files = {LIDAR_CHANNEL: (f"samples/{LIDAR_CHANNEL}/{logfile}__{LIDAR_CHANNEL}__{sample_ts}.pcd.bin", sample_ts, tk)}
         (root / files[LIDAR_CHANNEL][0]).write_bytes(cloud.tobytes())
         # Cameras, each at its own exposure time.
@@ -154,7 +156,7 @@ def write_scene(job: SceneJob, log: SceneLog) -> SceneRecords:
             _, _, cam_ego2g = ego_pose(tc)
             boxes = [BoxState(c, yaw, a.size, a.paint, a.track_id + 1) for a, c, yaw, _ in boxes_at(tc)
                      if np.linalg.norm(c[:2] - ego_xy) < 120.0]
-            img, visible = renderer.render(ch, cam_ego2g, boxes)
+            img, visible = renderer.render(ch, cam_ego2g, boxes, tc)
             for b in boxes:
                 if b.instance - 1 in vis_px and b.instance in visible:
                     vis_px[b.instance - 1][0] += visible[b.instance]
@@ -228,6 +230,8 @@ def write_scene(job: SceneJob, log: SceneLog) -> SceneRecords:
              # [start, end] timestamps [us] and the offset [m] of each recovery-data disturbance (simulate.py)
              "disturbances": [[us(d.start), us(d.end), round(d.offset, 3)] for d in log.disturbances],
              "twin_of": job.twin_of or None}
+    if log.controls is not None:
+        stats["signals"] = signal_record(job.location, log.variant, log.controls, dict(zip(sample_toks, key_times)))
     if expert_futures:
         stats["expert_futures"] = expert_futures
     return SceneRecords(tables, stats)
@@ -252,3 +256,12 @@ def _write_can_bus(root: Path, scene_name: str, log: SceneLog, ego_pose, us, key
     for name, msgs in (("pose", pose), ("steeranglefeedback", steer), ("route", route), ("meta", meta)):
         with open(can / f"{scene_name}_{name}.json", "w") as f:
             json.dump(msgs, f, separators=(",", ":"))
+
+
+def signal_record(location: str, variant: str, controls, sample_times: dict[str, float]) -> dict:
+    """A scene's junction controls for ``echop_synth.json``: the control, and per keyframe (sample token) the
+    state of each stop line of the map (its ``stop_line`` token): green / yellow / red for a light, stop for
+    a stop sign."""
+    lines = {s.id: token(location, variant, "stop_line", s.id) for s in controls.signals}
+    return {"control": controls.kind,
+            "states": {tok: {lines[s.id]: controls.state(s, t)[0] for s in controls.signals} for tok, t in sample_times.items()}}
