@@ -53,7 +53,7 @@ class DemoConfig:
     epochs: int = 4  # 1920 steps of batch 1 (6, 2880 steps, would exceed make demo's 20 min)
     seed: int = 0
     save_every: int = 50
-    drive_routes: str = "demo"  # closed loop: one route per family of echop drive's default set (v3)
+    drive_routes: str = "demo"  # closed loop: one route per family of echop drive's default set (v3) and one with lights
     drive_max_routes: int = 0  # 0: all routes of drive_routes
 
     def validate(self) -> None:

@@ -285,7 +285,8 @@ def render(results: dict, out: Path) -> str:
         lines += ["## Closed loop (echop drive)", "",
                   "The same checkpoints driving the synthetic world's simulator (highway-env traffic reacting to the "
                   "ego) through Bench2Drive's PID, scored with Bench2Drive's definitions; one route per scenario family "
-                  f"here, so every number rests on 4 routes (the full 48-route benchmark: `echop drive --routes v2`). "
+                  "and one junction with traffic lights here, so every number rests on 5 routes (the full 60-route "
+                  "benchmark: `echop drive --routes v3`). "
                   f"Details: `{cl['results']}`.", "", cl["table"], "",
                   "EchoP on one route (BEV with the plan in magenta beside the front camera):", "",
                   f"![closed loop]({_file(out, cl['gif'], 'closed-loop GIF')})", ""]

@@ -40,11 +40,12 @@ def test_route_sets_are_versioned_disjoint_from_training_seeds_and_validated(tmp
     assert all(a.family == b.family and a.traffic == b.traffic for a, b in replaced)
     assert not {r.seed for r in v1} & {b.seed for _, b in replaced}  # new scenarios, not renamed ones
     assert digest(v1) != digest(v2)
-    # dev and demo: the first routes of each family of v2, merge-12 in merge-00's place
+    # dev and demo: the first routes of each family of the default set (merge-12 in merge-00's place), then signal routes
     assert [r.route_id for r in load_route_set("dev")[1]] == [
         "intersection-00", "intersection-01", "roundabout-00", "roundabout-01", "highway-00", "highway-01", "merge-12",
-        "merge-01"]
-    assert [r.route_id for r in load_route_set("demo")[1]] == ["intersection-00", "roundabout-00", "highway-00", "merge-12"]
+        "merge-01", "intersection-lights-00", "intersection-stop-00"]
+    assert [r.route_id for r in load_route_set("demo")[1]] == ["intersection-00", "roundabout-00", "highway-00", "merge-12",
+                                                               "intersection-lights-00"]
     with pytest.raises(RouteSetError, match="unknown route set 'v9'"):
         load_route_set("v9")
     bad = tmp_path / "routes.json"

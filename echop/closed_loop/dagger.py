@@ -134,8 +134,8 @@ def dagger(cfg: DaggerConfig, progress=None) -> dict:
 
     def jobs(root: str) -> list[DaggerJob]:
         return [DaggerJob(i, f"scene-{cfg.first_scene + i:04d}", s["family"], int(s["seed"]) // 1000, root, synth.width,
-                          synth.height, synth.keyframes, synth.traffic, control=s.get("control", "priority"), sim_seed=int(s["seed"]),
-                          of=s["name"], dagger=run)
+                          synth.height, synth.keyframes, synth.traffic, control=s.get("signals", {}).get("control", "priority"),
+                          sim_seed=int(s["seed"]), of=s["name"], dagger=run)
                 for i, s in enumerate(scenes)]
 
     return write_dataset(synth, jobs, run_scene, lambda i: False, progress, record={"dagger": settings(cfg)})

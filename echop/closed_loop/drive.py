@@ -311,7 +311,20 @@ def markdown(results: dict) -> str:
                 r = results["planners"][name].get("per_route", {}).get(rid)
                 cells.append("–" if r is None else f"{_pct(r['outside_share'])} / {r['driving_score']:.0f}")
             lines.append(f"| {rid} | " + " | ".join(cells) + " |")
-    lines += ["", "Traffic_Signs has no routes: the synthetic world has no lights or signs. Numbers are not comparable "
-              "with Bench2Drive's (flat-shaded renders, highway-env traffic)."]
+    controls = sorted({c for m in results["planners"].values() for c in m.get("per_control", {})})
+    if controls:
+        lines += ["", "Junction controls: routes, DS / SR, and the red lights run and stop signs passed without a stop "
+                  "(Bench2Drive's red_light and stop_infraction, counted once per light or sign):", "",
+                  "| Method | " + " | ".join(controls) + " | red lights run | stop signs run |",
+                  "|---|" + "---|" * (len(controls) + 2)]
+        for name, m in results["planners"].items():
+            pc = m.get("per_control", {})
+            cells = [f"{_f(pc[c]['driving_score'], 1)} / {_f(pc[c]['success_rate'], 0)} ({pc[c]['routes']})" if c in pc
+                     else "–" for c in controls]
+            lines.append(f"| {name} | " + " | ".join(cells) + f" | {sum(v['red_light'] for v in pc.values())} | "
+                         f"{sum(v['stop_infraction'] for v in pc.values())} |")
+    else:
+        lines += ["", "Traffic_Signs has no routes in this set: none of its junctions has lights or signs (`v3` has them)."]
+    lines += ["", "Numbers are not comparable with Bench2Drive's (flat-shaded renders, highway-env traffic)."]
     return "\n".join(lines) + "\n"
 

@@ -280,6 +280,15 @@ def aggregate(records: list[dict]) -> dict:
     out["abilities"] = abilities
     if abilities:
         out["abilities_mean"] = float(np.mean([v["success_rate"] for v in abilities.values()]))
+    controls = sorted({r.get("control", "priority") for r in records})
+    if controls != ["priority"]:  # junctions with traffic lights or stop signs
+        out["per_control"] = {}
+        for c in controls:
+            sel = [r for r in records if r.get("control", "priority") == c]
+            out["per_control"][c] = {
+                "routes": len(sel), "driving_score": float(np.mean([r["scores"]["score_composed"] for r in sel])),
+                "success_rate": 100.0 * float(np.mean([succeeded(r) for r in sel])),
+                **{k: sum(len(r["infractions"].get(k, [])) for r in sel) for k in ("red_light", "stop_infraction")}}
     families = sorted({r["family"] for r in records})
     if len(families) > 1:
         out["per_family"] = {f: {k: v for k, v in aggregate([r for r in records if r["family"] == f]).items()

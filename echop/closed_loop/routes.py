@@ -16,8 +16,9 @@ can use (scene seeds are below 2^30 x 1000 + 8), so no route is a training scene
 * ``v1``: 48 routes, 12 per family; half of the highway routes have a lead vehicle that brakes hard. The expert
   fails 3: highway-env's traffic jams the junction for good in ``intersection-03`` and ``intersection-06`` (the
   expert is blocked), and in ``merge-00`` an NPC in the lane beside the ego changes lanes into it.
-* ``dev``: the first 2 routes of each family of the default set (8 routes; the same in ``v2`` and ``v3``).
-* ``demo``: the first route of each family of the default set (4 routes; the same in ``v2`` and ``v3``).
+* ``dev``: the first 2 routes of each family of the default set, then ``intersection-lights-00`` and
+  ``intersection-stop-00`` (10 routes).
+* ``demo``: the first route of each family of the default set, then ``intersection-lights-00`` (5 routes).
 
 A JSON file with a list of route objects (the fields of ``Route``) is a route set too.
 """
@@ -101,16 +102,20 @@ def _v2() -> list[Route]:
 
 
 SIGNAL_ROUTES = 6  # v3's routes per junction control (lights, stop signs)
+# Their traffic, even / odd candidates: at 2.5 the queues at a red and the oncoming traffic of a left turn keep the
+# expert stopped beyond the 20 s blocked test on most lit candidates (3 of the first 6 tried)
+SIGNAL_TRAFFIC = (1.0, 1.5)
 # v3 candidates on which the privileged expert does not succeed, left out (each the next number is taken instead)
-V3_SKIPPED: dict[str, tuple[int, ...]] = {"lights": (), "stop": ()}
+# (lights-01: blocked behind a stopped queue; stop-05: an NPC of the priority road hits the ego crossing slowly)
+V3_SKIPPED: dict[str, tuple[int, ...]] = {"lights": (1,), "stop": (5,)}
 
 
 def signal_route(control: str, k: int) -> Route:
     """Candidate k of the intersection routes with ``control`` (lights or stop signs): seeds of their own,
-    the intersection family's traffic of k's parity."""
+    ``SIGNAL_TRAFFIC`` of k's parity."""
     c = CONTROLS.index(control)  # 1, 2: above the four families' seed blocks
     return Route(f"intersection-{control}-{k:02d}", "intersection", SEED_BASE + 1000 * (len(FAMILIES) - 1 + c) + k,
-                 traffic=TRAFFIC["intersection"][k % 2], max_length=MAX_LENGTH["intersection"], control=control)
+                 traffic=SIGNAL_TRAFFIC[k % 2], max_length=MAX_LENGTH["intersection"], control=control)
 
 
 def _v3() -> list[Route]:
@@ -123,13 +128,16 @@ def _v3() -> list[Route]:
     return routes[: last + 1] + signal + routes[last + 1 :]
 
 
-def _first(n: int) -> list[Route]:
-    """The first n routes of each family of the default set."""
+def _first(n: int, controls: tuple[str, ...] = ()) -> list[Route]:
+    """The first n routes of each family of the default set (junctions under the priority rules), then the
+    first route of each junction control in ``controls``."""
     routes = BUILTIN[VERSION]()
-    return [r for family in FAMILIES for r in [q for q in routes if q.family == family][:n]]
+    plain = [r for family in FAMILIES for r in [q for q in routes if q.family == family and q.control == "priority"][:n]]
+    return plain + [next(r for r in routes if r.control == c) for c in controls]
 
 
-BUILTIN = {"v3": _v3, "v2": _v2, "v1": _v1, "dev": lambda: _first(2), "demo": lambda: _first(1)}
+BUILTIN = {"v3": _v3, "v2": _v2, "v1": _v1, "dev": lambda: _first(2, ("lights", "stop")),
+           "demo": lambda: _first(1, ("lights",))}
 
 
 def validate_route(r: dict, where: str) -> Route:

@@ -137,16 +137,18 @@ class TrafficControls:
         return float(max(-need, -B_STOP))
 
     def regulate(self, road, t: float, ego=None) -> None:
-        """Apply the controls to highway-env's traffic after ``road.act()``: with lights, the right of way
-        follows the green; every NPC that must stop for its approach's light or sign brakes for the line."""
+        """Apply the controls to highway-env's traffic after ``road.act()``: every NPC that must stop for its
+        approach's light or sign brakes for the line. With lights, highway-env's right of way (``RegulatedRoad``,
+        by lane priority) becomes: a vehicle inside the junction clears it first (left turns yield to the
+        others there), then the approaches with green; an approach's priority never changes under a vehicle
+        already in the junction, which would leave two of them yielding to each other for good."""
         if self.kind == "lights":
             green = {g for g in (0, 1) if self.cycle.state(g, t)[0] != "red"}
             for (a, b, i), lane in _junction_lanes(road.network):
-                corner = int(a[-1])
                 base = getattr(lane, "base_priority", None)
                 if base is None:
-                    base = lane.base_priority = lane.priority
-                lane.priority = base % 2 + 2 if corner % 2 in green else base % 2  # left turns keep the lower one
+                    base = lane.base_priority = lane.priority  # highway-env's: odd straight / right, even left turns
+                lane.priority = (4 if base % 2 else 3) if a.startswith("ir") else (2 if int(a[1:]) % 2 in green else 0)
         for v in road.vehicles:
             if v is ego or getattr(v, "lane_index", None) not in self.by_lane:
                 continue
@@ -161,10 +163,11 @@ class TrafficControls:
 
 
 def _junction_lanes(network):
-    """Incoming and turning lanes of the four-way junction: ((from, to, id), lane)."""
+    """Incoming (``o<k>`` -> ``ir<k>``) and turning (``ir<k>`` -> ``il<j>``) lanes of the four-way junction:
+    ((from, to, id), lane)."""
     for a, tos in network.graph.items():
-        if a[:2] in ("ir",) or (a[0] == "o" and a[1:].isdigit()):
-            for b, lanes in tos.items():
+        for b, lanes in tos.items():
+            if a.startswith("ir") or (a.startswith("o") and b.startswith("ir")):
                 for i, lane in enumerate(lanes):
                     yield (a, b, i), lane
 
