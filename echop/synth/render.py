@@ -225,7 +225,7 @@ class CameraRenderer:
                 normal /= np.linalg.norm(normal)
                 shade = self.style.ambient + (1 - self.style.ambient) * max(0.0, float(normal @ sun))
                 if prop is not None:  # a light head, a pole or a sign: its lamps and plates glow unshaded
-                    if not (prop[1] and name != "front"):  # a sign's plate is only its octagons
+                    if not prop[1]:  # a sign's plate is only its octagons
                         draw(face @ R.T + t, tuple(float(c) for c in np.clip(self._fog(paint * shade * self.tint, dist_b), 0, 255)))
                         draw(face @ R.T + t, 0, target=ids)
                     for detail, dcol in (prop[2] if name == "front" else prop[3] if name == "rear" else []):
