@@ -229,3 +229,22 @@ def test_a_dataset_with_signals_records_them_in_the_map_the_record_and_the_infos
     drawn = [(i["token"], v) for i in infos if i["scene_name"] == lit["name"] for v in i["map_vectors"]
              if v["cls_name"] == "stop_line"]
     assert drawn and all(v["state"] == states[tok][v["token"]] for tok, v in drawn)
+    # the BEV figure draws a stop line in its light's colour
+    import io
+
+    import cv2
+
+    from echop.viz import SIGNAL_COLOURS, bev_figure
+
+    info = next(i for i in infos if any(v["cls_name"] == "stop_line" for v in i["map_vectors"]))
+    state = next(v["state"] for v in info["map_vectors"] if v["cls_name"] == "stop_line")
+    rgb = np.array([int(SIGNAL_COLOURS[state][k : k + 2], 16) for k in (1, 3, 5)])
+
+    def coloured(i):
+        buf = io.BytesIO()
+        bev_figure(i, np.cumsum(i["gt_ego_fut_trajs"], axis=0), buf)
+        img = cv2.imdecode(np.frombuffer(buf.getvalue(), np.uint8), cv2.IMREAD_COLOR)[..., ::-1].astype(int)
+        return int((np.abs(img - rgb).sum(axis=-1) < 30).sum())
+
+    without = {**info, "map_vectors": [v for v in info["map_vectors"] if v["cls_name"] != "stop_line"]}
+    assert coloured(info) > 20 + coloured(without)
