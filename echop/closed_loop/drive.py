@@ -311,7 +311,7 @@ def markdown(results: dict) -> str:
                 r = results["planners"][name].get("per_route", {}).get(rid)
                 cells.append("–" if r is None else f"{_pct(r['outside_share'])} / {r['driving_score']:.0f}")
             lines.append(f"| {rid} | " + " | ".join(cells) + " |")
-    controls = sorted({c for m in results["planners"].values() for c in m.get("per_control", {})})
+    controls = list(dict.fromkeys(c for m in results["planners"].values() for c in m.get("per_control", {})))
     if controls:
         lines += ["", "Junction controls: routes, DS / SR, and the red lights run and stop signs passed without a stop "
                   "(Bench2Drive's red_light and stop_infraction, counted once per light or sign):", "",

@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.signal import savgol_filter
 
+from ..synth.signals import CONTROLS, STOP_ZONE, STOPPED, TAIL
+
 PENALTY = {"collisions_pedestrian": 0.50, "collisions_vehicle": 0.60, "collisions_layout": 0.65,
            "red_light": 0.70, "stop_infraction": 0.80, "scenario_timeouts": 0.70, "yield_emergency_vehicle_infractions": 0.70}
 INFRACTIONS = (*PENALTY, "outside_route_lanes", "route_dev", "route_timeout", "vehicle_blocked", "min_speed_infractions")
@@ -76,8 +78,6 @@ class TrafficRuleMonitor:
         and ``speed``; ``t`` [s] is the time of the tick's end."""
         if self.controls is None:
             return
-        from ..synth.signals import STOP_ZONE, STOPPED, TAIL
-
         fwd = np.array([np.cos(heading), np.sin(heading)])
         for s in self.controls.signals:
             if s.id in self.counted or float(fwd @ s.forward) <= 0.0:
@@ -280,7 +280,7 @@ def aggregate(records: list[dict]) -> dict:
     out["abilities"] = abilities
     if abilities:
         out["abilities_mean"] = float(np.mean([v["success_rate"] for v in abilities.values()]))
-    controls = sorted({r.get("control", "priority") for r in records})
+    controls = [c for c in CONTROLS if any(r.get("control", "priority") == c for r in records)]
     if controls != ["priority"]:  # junctions with traffic lights or stop signs
         out["per_control"] = {}
         for c in controls:
