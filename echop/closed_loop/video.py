@@ -53,11 +53,10 @@ def frame(ep: Episode, plan_lidar: np.ndarray | None, title: str, command: str |
     img, _ = ep.renderer.render("CAM_FRONT", ep.ego_pose(ep.tick)[2], ep.boxes(), ep.t)
     cam = cv2.cvtColor(cv2.resize(img, (int(BEV_SIZE * img.shape[1] / img.shape[0]), BEV_SIZE)), cv2.COLOR_BGR2RGB)
     out = np.concatenate([bev, cam], axis=1)
-    caption = f"{title}  t={ep.t:4.1f}s  v={ep.ego.speed:4.1f}m/s  RC={ep.rc.percentage:5.1f}%  " \
-              f"collisions={len(ep.collisions.events)}" + (f"  cmd={command}" if command else "") + \
-              (f"  light={light}" if light else "")
+    caption = f"{title}  t={ep.t:4.1f}s  v={ep.ego.speed:4.1f}m/s" + (f"  light={light}" if light else "") + \
+              f"  RC={ep.rc.percentage:5.1f}%  collisions={len(ep.collisions.events)}" + (f"  cmd={command}" if command else "")
     bar = np.zeros((22, out.shape[1], 3), np.uint8)
-    cv2.putText(bar, caption, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(bar, caption, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA)
     return np.concatenate([bar, out], axis=0)
 
 
