@@ -146,7 +146,7 @@ def _demo(args: argparse.Namespace) -> int:
     from .demo import DemoConfig, demo
 
     cfg = DemoConfig(data=args.data, out=args.out, scenes=args.scenes, synth_seed=args.synth_seed, traffic=args.traffic,
-                     epochs=args.epochs, seed=args.seed)
+                     epochs=args.epochs, seed=args.seed, signals=args.signals)
     return _resumable("demo", lambda: demo(cfg))
 
 
@@ -338,6 +338,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, default=d.epochs, help="training epochs of each model (2: about 5 min per camera model)")
     p.add_argument("--traffic", type=float, default=d.traffic, help="traffic density multiplier of the dataset")
     p.add_argument("--seed", type=int, default=d.seed, help="training seed, the same for every model")
+    p.add_argument("--signals", type=float, default=d.signals, metavar="SHARE",
+                   help="the share of the dataset's intersection scenes with traffic lights or stop signs (0: none)")
     p.set_defaults(func=_demo)
 
     from .study import StudyConfig

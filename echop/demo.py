@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .ablate import ABLATIONS
+from .errors import InputError
 from .labels import COMMANDS
 from .report import write_report
 from .stages import VERSION, check_settings, drop_stale_runs, ensure_dataset, ensure_evaluated, ensure_infos, ensure_trained
@@ -50,6 +51,7 @@ class DemoConfig:
     image_size: tuple[int, int] = (640, 360)
     traffic: float = 2.5  # denser than the default mix: 4.3 scored agents per val keyframe instead of 0.6
     recovery_every: float = 0.0  # [s] recovery data: disturbed twins of the training scenes (0: none; echop synth)
+    signals: float = 0.0  # the share of intersection scenes with traffic lights or stop signs (echop synth --signals)
     epochs: int = 4  # 1920 steps of batch 1 (6, 2880 steps, would exceed make demo's 20 min)
     seed: int = 0
     save_every: int = 50
@@ -58,13 +60,15 @@ class DemoConfig:
 
     def validate(self) -> None:
         check_settings(self.scenes, self.epochs, self.traffic, self.seed)
+        if not 0 <= self.signals <= 1:
+            raise InputError(f"--signals must be a share between 0 and 1 (got {self.signals})")
 
     def synth(self):
         from .synth.generate import SynthConfig
 
         return SynthConfig(out=self.data, scenes=self.scenes, seed=self.synth_seed, keyframes=self.keyframes,
                            width=self.image_size[0], height=self.image_size[1], version=VERSION, traffic=self.traffic,
-                           recovery_every=self.recovery_every)
+                           recovery_every=self.recovery_every, signals=self.signals)
 
 
 def figure_samples(infos: list[dict]) -> list[int]:

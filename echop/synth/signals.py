@@ -26,7 +26,6 @@ from dataclasses import dataclass
 import numpy as np
 
 CONTROLS = ("priority", "lights", "stop")
-LIGHT_STATES = ("green", "yellow", "red")
 STOP_LINE_BEFORE_END = 5.0  # [m] stop line before the end of the incoming lane (the zebra is 1-4 m before it)
 STOP_ZONE = 4.0  # [m] a full stop counts with the front this close to the line (RunningStopTest)
 STOPPED = 0.1  # [m/s] below this a vehicle has stopped (RunningStopTest's SPEED_THRESHOLD)
@@ -102,9 +101,6 @@ class TrafficControls:
         if signal.kind == "stop_sign":
             return "stop", float("inf")
         return self.cycle.state(signal.group, t)
-
-    def states(self, t: float) -> dict[int, str]:
-        return {s.id: self.state(s, t)[0] for s in self.signals}
 
     def must_stop(self, signal: Signal, t: float, gap: float, speed: float, length: float, stopped: bool) -> bool:
         """Whether a vehicle whose front is ``gap`` [m] before the line (< 0: past it) must stop there.
