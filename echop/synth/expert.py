@@ -12,6 +12,10 @@ It sees the true state of every vehicle and the planned routes of the IDM traffi
   +-0.5 s time buffer. The highest conflict-free acceleration wins; when none is, the one whose first
   conflict comes latest (clearing a junction beats stopping inside it). This is how the expert yields at
   the intersection, at the roundabout and when merging.
+* **Signals** (``signals``): at a junction with traffic lights or stop signs, the acceleration is capped by
+  the rule every road user follows there (``TrafficControls.must_stop``, ``stop_acceleration``): it stops
+  for red and for an amber it would not clear, and makes a full stop at a stop sign before the conflict
+  check lets it go.
 * **Lane changes** (highway, merge): MOBIL-style safety (the new follower must not brake harder than
   2 m/s^2 and both gaps must be large enough); overtake on the left when the leader is slow, return
   right when the right lane is free, and merge from the on-ramp's acceleration lane at the first gap.

@@ -1,5 +1,5 @@
 """A coarse LIDAR_TOP scan: 32 beams (the HDL-32E elevation fan of nuScenes) ray-cast against the flat
-ground and the vehicle boxes. Output follows ``.pcd.bin``: float32 (x, y, z, intensity, ring) in the
+ground and boxes: the vehicles, and the poles, light heads and sign plates of a junction's signals. Output follows ``.pcd.bin``: float32 (x, y, z, intensity, ring) in the
 LIDAR_TOP frame (x right, y forward, z up)."""
 
 from __future__ import annotations
