@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.signal import savgol_filter
+from shapely.geometry import LineString
 
 from ..synth.signals import CONTROLS, STOP_ZONE, STOPPED, TAIL
 
@@ -88,24 +89,14 @@ class TrafficRuleMonitor:
                 gap = float((s.centre - front_after) @ s.forward)
                 if speed < STOPPED and 0.0 <= gap <= STOP_ZONE and abs(float((front_after - s.centre) @ s.right)) <= half:
                     self.stopped.add(s.id)
-                if _crosses(front_before, front_after, *s.line) and s.id not in self.stopped:
+                if s.id not in self.stopped and LineString([front_before, front_after]).intersects(LineString(s.line)):
                     self.counted.add(s.id)
                     self.stop_infraction.append(f"stop sign {s.id} passed without a stop at t={t:.1f} s")
             else:
                 rear = fwd * (length / 2 - TAIL * length)
-                if self.controls.state(s, t)[0] == "red" and _crosses(before + rear, after + rear, *s.line):
+                if self.controls.state(s, t)[0] == "red" and LineString([before + rear, after + rear]).intersects(LineString(s.line)):
                     self.counted.add(s.id)
                     self.red_light.append(f"light {s.id} run at red at t={t:.1f} s, {speed:.1f} m/s")
-
-
-def _crosses(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray) -> bool:
-    """Whether the segment p0 -> p1 crosses the segment a - b (touching p1 counts, touching p0 does not)."""
-    def side(u, v, w):
-        return (v[0] - u[0]) * (w[1] - u[1]) - (v[1] - u[1]) * (w[0] - u[0])
-
-    d0, d1 = side(a, b, p0), side(a, b, p1)
-    e0, e1 = side(p0, p1, a), side(p0, p1, b)
-    return d0 != 0 and d0 * d1 <= 0 and e0 * e1 <= 0
 
 
 class CollisionLog:

@@ -13,7 +13,7 @@ It sees the true state of every vehicle and the planned routes of the IDM traffi
   conflict comes latest (clearing a junction beats stopping inside it). This is how the expert yields at
   the intersection, at the roundabout and when merging.
 * **Signals** (``signals``): at a junction with traffic lights or stop signs, the acceleration is capped by
-  the rule every road user follows there (``TrafficControls.must_stop``, ``stop_acceleration``): it stops
+  the rule every road user follows there (``TrafficControls.obey``): it stops
   for red and for an amber it would not clear, and makes a full stop at a stop sign before the conflict
   check lets it go.
 * **Lane changes** (highway, merge): MOBIL-style safety (the new follower must not brake harder than
@@ -28,7 +28,6 @@ from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
 from .roadgeom import RoadGeometry, wrap
-from .signals import STOP_ZONE, STOPPED
 
 A_MAX = 2.0  # comfortable acceleration [m/s^2]
 B_COMF = 3.0  # comfortable braking [m/s^2]
@@ -222,10 +221,7 @@ class Expert:
             if sig.id not in self.line_s:
                 self.line_s[sig.id] = self.path.project(sig.centre)[0]
             gap = self.line_s[sig.id] - s - ego.LENGTH / 2  # [m] front bumper to the line
-            if sig.kind == "stop_sign" and ego.speed < STOPPED and 0 <= gap <= STOP_ZONE:
-                self.stops_done.add(sig.id)
-            if controls.must_stop(sig, t, gap, ego.speed, ego.LENGTH, sig.id in self.stops_done):
-                a = min(a, controls.stop_acceleration(gap, ego.speed, A_MAX))
+            a = min(a, controls.obey(sig, t, gap, ego.speed, ego.LENGTH, self.stops_done, A_MAX))
         return a
 
     def _merge_gap_seeking(self) -> float:

@@ -15,6 +15,7 @@ overlaps). A light head shows its current state: the lit lamp bright, the others
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -75,6 +76,17 @@ class BoxState:
     instance: int
 
 
+class Prop(NamedTuple):
+    """A signal part to draw (``signals.Part`` in the global frame): its cuboid, whether it is a stop sign's
+    plate (drawn as its octagons only), and the details just off its front and back faces: (polygon [K, 3]
+    global, BGR), the lamps or the octagons."""
+
+    box: BoxState
+    plate: bool
+    front: list
+    back: list
+
+
 def box_corners(center: np.ndarray, yaw: float, size: tuple[float, float, float]) -> np.ndarray:
     """[8, 3] corners: bottom face (front-left, front-right, rear-right, rear-left), then the top face."""
     l, w, h = size
@@ -116,6 +128,7 @@ class CameraRenderer:
         self.rig = {k: v for k, v in rig.items() if v.intrinsic is not None}
         self.style = style
         self.to_global, self.controls = to_global, controls
+        self._props: dict[tuple, list[Prop]] = {}  # the signal parts per combination of light states
         tint = np.array(style.tint)
         self.tint = tint
         polys, colours = [], []
@@ -202,15 +215,11 @@ class CameraRenderer:
         ids = np.zeros((H, W), np.uint16)
         hulls: dict[int, float] = {}
         image_box = box(0, 0, W, H)
-        props = [self._prop(p) for p in signals.parts(self.controls, time_s)]
-        things = [(np.linalg.norm(b.center - cam_pos), b) for b in boxes] + \
-                 [(np.linalg.norm(p[0].center - cam_pos), p) for p in props]
-        for dist_b, b in sorted(things, key=lambda x: -x[0]):
+        things = [(np.linalg.norm(b.center - cam_pos), b, None) for b in boxes] + \
+                 [(np.linalg.norm(p.box.center - cam_pos), p.box, p) for p in self._signal_props(time_s)]
+        for dist_b, b, prop in sorted(things, key=lambda x: -x[0]):
             if dist_b > FAR_CULL:
                 continue
-            prop = None
-            if isinstance(b, tuple):
-                b, prop = b[0], b
             corners = box_corners(b.center, b.yaw, b.size)
             cc = corners @ R.T + t
             if cc[:, 2].max() < NEAR or _outside_frustum(cc, K, W, H):
@@ -225,10 +234,10 @@ class CameraRenderer:
                 normal /= np.linalg.norm(normal)
                 shade = self.style.ambient + (1 - self.style.ambient) * max(0.0, float(normal @ sun))
                 if prop is not None:  # a light head, a pole or a sign: its lamps and plates glow unshaded
-                    if not prop[1]:  # a sign's plate is only its octagons
+                    if not prop.plate:
                         draw(face @ R.T + t, tuple(float(c) for c in np.clip(self._fog(paint * shade * self.tint, dist_b), 0, 255)))
                         draw(face @ R.T + t, 0, target=ids)
-                    for detail, dcol in (prop[2] if name == "front" else prop[3] if name == "rear" else []):
+                    for detail, dcol in (prop.front if name == "front" else prop.back if name == "rear" else []):
                         draw(detail @ R.T + t, tuple(float(c) for c in np.clip(self._fog(np.array(dcol) * self.tint, dist_b), 0, 255)))
                         draw(detail @ R.T + t, 0, target=ids)
                     continue
@@ -247,9 +256,17 @@ class CameraRenderer:
         visible = {i: min(1.0, counts[i] / a) if a > 1.0 else 0.0 for i, a in hulls.items()}
         return img, visible
 
-    def _prop(self, part: signals.Part) -> tuple[BoxState, bool, list, list]:
-        """A signal part as a box to draw (global), whether it is a sign's plate, and its front and back
-        details: (polygon [K, 3] global, BGR), lamps or octagons just off the face."""
+    def _signal_props(self, time_s: float) -> list[Prop]:
+        """The junction's signal parts at ``time_s``, built once per combination of light states."""
+        if self.controls is None:
+            return []
+        key = tuple(self.controls.state(s, time_s)[0] for s in self.controls.signals)
+        if key not in self._props:
+            self._props[key] = [self._prop(p) for p in signals.parts(self.controls, time_s)]
+        return self._props[key]
+
+    def _prop(self, part: signals.Part) -> Prop:
+        """A signal part in the global frame, with its lamps or octagons."""
         centre, yaw, size = part.box(self.to_global)
         b = BoxState(centre, yaw, size, part.colour, 0)
         f, xy, (depth, width, _) = np.array([np.cos(yaw), np.sin(yaw)]), centre[:2], size
@@ -267,8 +284,8 @@ class CameraRenderer:
         if part.octagon:
             half = width / 2
             front = [(plate(zc, half, 8, 1, 0.01), signals.SIGN_WHITE), (plate(zc, 0.85 * half, 8, 1, 0.02), signals.SIGN_RED)]
-            return b, True, front, [(plate(zc, half, 8, -1, 0.01), signals.POLE_COLOUR)]
-        return b, False, [(plate(z, signals.LAMP / 2, 4, 1, 0.01), c) for z, c in part.lamps], []
+            return Prop(b, True, front, [(plate(zc, half, 8, -1, 0.01), signals.POLE_COLOUR)])
+        return Prop(b, False, [(plate(z, signals.LAMP / 2, 4, 1, 0.01), c) for z, c in part.lamps], [])
 
     def finish(self, img: np.ndarray, seed: int) -> bytes:
         """Sensor noise and JPEG encoding (deterministic for a given ``seed``)."""

@@ -132,6 +132,17 @@ class TrafficControls:
             return min(free, 0.5 * (d - 0.3)) if speed < 0.5 else free
         return float(max(-need, -B_STOP))
 
+    def obey(self, signal: Signal, t: float, gap: float, speed: float, length: float, stops_done: set[int],
+             free: float) -> float:
+        """The acceleration a vehicle whose front is ``gap`` [m] before ``signal``'s line may take: ``free`` (its
+        own choice) unless it must stop there. A full stop at a stop sign is added to ``stops_done``, the ids of
+        the signs where this vehicle has stopped."""
+        if signal.kind == "stop_sign" and speed < STOPPED and 0 <= gap <= STOP_ZONE:
+            stops_done.add(signal.id)
+        if self.must_stop(signal, t, gap, speed, length, signal.id in stops_done):
+            return self.stop_acceleration(gap, speed, free)
+        return free
+
     def regulate(self, road, t: float, ego=None) -> None:
         """Apply the controls to highway-env's traffic after ``road.act()``: every NPC that must stop for its
         approach's light or sign brakes for the line. With lights, highway-env's right of way (``RegulatedRoad``,
@@ -150,12 +161,10 @@ class TrafficControls:
                 continue
             signal = self.by_lane[v.lane_index]
             gap = signal.s_line - v.lane.local_coordinates(v.position)[0] - v.LENGTH / 2
-            done = signal.id in getattr(v, "stops_done", ())
-            if signal.kind == "stop_sign" and not done and v.speed < STOPPED and 0 <= gap <= STOP_ZONE:
-                v.stops_done = getattr(v, "stops_done", frozenset()) | {signal.id}
-                done = True
-            if self.must_stop(signal, t, gap, v.speed, v.LENGTH, done):
-                v.action = {**v.action, "acceleration": self.stop_acceleration(gap, v.speed, v.action["acceleration"])}
+            if not hasattr(v, "stops_done"):
+                v.stops_done = set()
+            v.action = {**v.action, "acceleration": self.obey(signal, t, gap, v.speed, v.LENGTH, v.stops_done,
+                                                              v.action["acceleration"])}
 
 
 def _junction_lanes(network):
