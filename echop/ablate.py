@@ -1,6 +1,6 @@
 """``echop ablate``: train and evaluate a list of configurations with the same budget and seed, and write
 one comparison table (``ablations.md`` + ``ablations.json``): CFC on/off, N_s 8/16, the
-λ_futbev / λ_curbev grid of the paper's "Ablation for the loss weight" table, and, for the ``tiny``
+(λ_curbev, λ_futbev) pairs of the paper's "Ablation for the loss weight" table, and, for the ``tiny``
 preset, each short-budget setting (``config.SHORT_BUDGET``) set back to the paper's value."""
 
 from __future__ import annotations
@@ -15,10 +15,9 @@ ABLATIONS: dict[str, list[str]] = {
     "SSR (no CFC, λ_futbev=1.0)": ["model.cfc=false", "model.loss.futbev=1.0"],
     "N_s=8": ["model.num_tokens=8"],
     "N_s=16": ["model.num_tokens=16"],
-    "λ=(0.1, 0.5)": ["model.loss.futbev=0.1", "model.loss.curbev=0.5"],
-    "λ=(0.5, 0.5)": ["model.loss.futbev=0.5", "model.loss.curbev=0.5"],
-    "λ=(0.1, 0.8)": ["model.loss.futbev=0.1", "model.loss.curbev=0.8"],
-    "λ=(0.5, 0.1)": ["model.loss.futbev=0.5", "model.loss.curbev=0.1"],
+    # the paper's Table 4 pairs besides EchoP's own (λ_curbev=0.1, λ_futbev=0.5)
+    "λ_curbev=0.5, λ_futbev=0.5": ["model.loss.curbev=0.5", "model.loss.futbev=0.5"],
+    "λ_curbev=0.1, λ_futbev=0.8": ["model.loss.curbev=0.1", "model.loss.futbev=0.8"],
     "trajectory loss only": ["model.loss.futbev=0", "model.loss.curbev=0"],
     "EchoP, traj_norm=false": ["model.traj_norm=false"],
     "EchoP, can_bus_norm=false": ["model.can_bus_norm=false"],

@@ -151,14 +151,25 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _study(args: argparse.Namespace) -> int:
-    from .study import StudyConfig, study
+    from dataclasses import replace
 
-    try:
-        seeds = tuple(int(s) for s in args.seeds.split(","))
-    except ValueError:
-        raise InputError(f"--seeds must be comma-separated integers such as 0,1,2 (got {args.seeds!r})") from None
-    cfg = StudyConfig(data=args.data, out=args.out, scenes=args.scenes, synth_seed=args.synth_seed, traffic=args.traffic,
-                      seeds=seeds, epochs=args.epochs)
+    from .study import StudyConfig, quick, study
+
+    given = {}
+    if args.seeds is not None:
+        try:
+            given["seeds"] = tuple(int(s) for s in args.seeds.split(","))
+        except ValueError:
+            raise InputError(f"--seeds must be comma-separated integers such as 0,1,2 (got {args.seeds!r})") from None
+    if args.tables is not None:
+        given["tables"] = tuple(t.strip() for t in args.tables.split(",") if t.strip())
+    for key in ("data", "out", "scenes", "synth_seed", "traffic", "epochs", "routes", "max_routes"):
+        if getattr(args, key) is not None:
+            given[key] = getattr(args, key)
+    if args.setting == "short" and "out" not in given:
+        given["out"] = f"{StudyConfig.out}_short"
+    cfg = StudyConfig(setting=args.setting)
+    cfg = quick(cfg, **given) if args.quick else replace(cfg, **given)
     return _resumable("study", lambda: study(cfg))
 
 
@@ -342,18 +353,28 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the share of the dataset's intersection scenes with traffic lights or stop signs (0: none)")
     p.set_defaults(func=_demo)
 
-    from .study import StudyConfig
+    from .study import QUICK, SETTINGS, TABLES, StudyConfig
 
     st = StudyConfig()
-    p = sub.add_parser("study", help="the CFC ablation over seeds: SSR and EchoP trained per seed, mean ± std and "
-                                     "paired differences in one table")
-    p.add_argument("--data", default=st.data, help="dataset folder (generated once, reused while settings match)")
-    p.add_argument("--out", default=st.out)
-    p.add_argument("--scenes", type=int, default=st.scenes)
-    p.add_argument("--synth-seed", type=int, default=st.synth_seed)
-    p.add_argument("--traffic", type=float, default=st.traffic)
-    p.add_argument("--seeds", default=",".join(map(str, st.seeds)), help="training seeds, e.g. 0,1,2")
-    p.add_argument("--epochs", type=int, default=st.epochs, help="training epochs of each run")
+    p = sub.add_parser("study", help="the paper's ablations over seeds, open and closed loop: every arm trained per seed, "
+                                     "mean ± std, paired differences with 95 %% confidence intervals")
+    p.add_argument("--tables", help=f"comma-separated, from {', '.join(TABLES)} (default: {','.join(st.tables)}; "
+                                    "consistency comes with cfc)")
+    p.add_argument("--setting", choices=SETTINGS, default=st.setting,
+                   help="faithful: the paper's modelling flags (world_model_grad=1 ...); short: the tiny preset's "
+                        "short-budget flags (default --out gets the suffix _short)")
+    p.add_argument("--quick", action="store_true",
+                   help="the whole pipeline, every table, on a small dataset with 2 seeds and one short epoch per run "
+                        f"(into {QUICK['out']}): a check in minutes before committing hours")
+    p.add_argument("--data", help=f"dataset folder, generated once and reused while settings match (default {st.data})")
+    p.add_argument("--out", help=f"default {st.out}")
+    p.add_argument("--scenes", type=int, help=f"default {st.scenes}")
+    p.add_argument("--synth-seed", type=int, help=f"default {st.synth_seed}")
+    p.add_argument("--traffic", type=float, help=f"default {st.traffic}")
+    p.add_argument("--seeds", help=f"training seeds, e.g. 0,1,2 (default {','.join(map(str, st.seeds))})")
+    p.add_argument("--epochs", type=int, help=f"training epochs of each run (default {st.epochs})")
+    p.add_argument("--routes", help=f"echop drive's route set for the closed loop, or none (default {st.routes})")
+    p.add_argument("--max-routes", type=int, help="drive only the set's first N routes (default: all)")
     p.set_defaults(func=_study)
 
     p = sub.add_parser("drive", help="closed loop on the synthetic world's simulator: Bench2Drive's PID, route planner "
