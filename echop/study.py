@@ -24,7 +24,10 @@ augmentation), without which the CPU budget does not hold. Every stage is reused
 (``echop.stages``), so an interrupted study continues where it stopped; runs shared by two tables (SSR and
 EchoP with 16 tokens) are trained once.
 
-Output (``--out``): ``seed<k>/<arm>/`` (runs, ``eval/``, ``drive/``), ``drive_references/``, ``<table>.md`` and
+The references are trained or driven once: the ego-status MLP (no cameras; first seed) and, on the route set,
+the privileged expert and constant velocity.
+
+Output (``--out``): ``seed<k>/<arm>/`` (runs, ``eval/``, ``drive/``), ``ego_mlp/``, ``drive_references/``, ``<table>.md`` and
 ``<table>.json`` per table, and ``study.md``, which holds every table made so far.
 """
 
@@ -273,16 +276,18 @@ def study(cfg: StudyConfig = StudyConfig(), log=print) -> Path:
     closed = cfg.routes != "none"
     references = ensure_driven("the references", out / "drive_references", {}, cfg, log,
                                ("expert", "constant velocity")) if closed else {}
+    base = [f"train_infos={paths['train']}", f"val_infos={paths['val']}", f"optim.epochs={cfg.epochs}", f"save_every={cfg.save_every}",
+            "keep_last=1"]
+    mlp_cfg = load("tiny", None, [*base, "planner=ego_mlp", f"run_dir={out / 'ego_mlp'}", f"seed={cfg.seeds[0]}"])
+    mlp = ensure_evaluated("ego-status MLP", Path(ensure_trained("ego-status MLP", mlp_cfg, log)["checkpoint"]), paths["val"],
+                           out / "ego_mlp" / "eval", log)  # the reference without cameras, one seed
     results, runs = {}, {}
     for seed in cfg.seeds:
         for label in cfg.arms():
             arm = ARMS[label]
             name = f"{label}, seed {seed}"
             run = out / f"seed{seed}" / arm.folder
-            tcfg = load("tiny", None, [*setting_overrides(cfg.setting), *arm.overrides, f"train_infos={paths['train']}",
-                                       f"val_infos={paths['val']}", f"run_dir={run}", f"optim.epochs={cfg.epochs}",
-                                       f"seed={seed}", f"save_every={cfg.save_every}",
-                                       "keep_last=1"])
+            tcfg = load("tiny", None, [*setting_overrides(cfg.setting), *arm.overrides, *base, f"run_dir={run}", f"seed={seed}"])
             trained = ensure_trained(name, tcfg, log)
             ckpt = Path(trained["checkpoint"])
             evaluated = ensure_evaluated(name, ckpt, paths["val"], run / "eval", log)
@@ -299,7 +304,8 @@ def study(cfg: StudyConfig = StudyConfig(), log=print) -> Path:
     intro = (f"Synthetic dataset `{root}` ({cfg.scenes} scenes, seed {cfg.synth_seed}, traffic x{cfg.traffic:g}): "
              f"{len(train_infos)} training and {len(val_infos)} validation keyframes. Preset `tiny`, setting `{cfg.setting}` "
              f"({flags}), {some['steps']} steps of batch 1 per run, seeds {', '.join(map(str, cfg.seeds))}; EMA weights. "
-             f"{loop}")
+             f"Without cameras on this val split: constant velocity {mlp['constant_velocity']['uniad']['L2']['avg']:.3f} m L2 avg "
+             f"(UniAD), the ego-status MLP {mlp['model']['uniad']['L2']['avg']:.3f} m (seed {cfg.seeds[0]}). {loop}")
     made = []
     for key in [t for t in TABLES if t in cfg.tables or (t == "consistency" and "cfc" in cfg.tables)]:
         table = TABLES[key]

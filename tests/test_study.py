@@ -109,6 +109,7 @@ def test_study_runs_is_interrupted_and_continues(tmp_path, monkeypatch):
     result = json.loads((path.parent / "cfc.json").read_text())
     assert "| L2 avg UniAD (m) |" in text and "nan" not in text.lower() and "| closed loop: driving score |" in text
     assert "## Temporal consistency" in text and "the references score: expert DS 100.00" in text
+    assert "the ego-status MLP " in text and (tmp_path / "runs" / "ego_mlp" / "eval" / "metrics.json").is_file()
     assert result["summary"]["L_curbev"]["seeds"] == [0, 1] and len(result["runs"]) == 4
     assert result["config"]["setting"] == "faithful"
     for seed in (0, 1):
