@@ -166,10 +166,10 @@ def _study(args: argparse.Namespace) -> int:
     for key in ("data", "out", "scenes", "synth_seed", "traffic", "epochs", "routes", "max_routes"):
         if getattr(args, key) is not None:
             given[key] = getattr(args, key)
-    if args.setting == "short" and "out" not in given:
-        given["out"] = f"{StudyConfig.out}_short"
     cfg = StudyConfig(setting=args.setting)
     cfg = quick(cfg, **given) if args.quick else replace(cfg, **given)
+    if cfg.setting == "short" and "out" not in given:  # never into the faithful study's runs
+        cfg = replace(cfg, out=f"{cfg.out}_short")
     return _resumable("study", lambda: study(cfg))
 
 

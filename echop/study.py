@@ -41,7 +41,8 @@ import numpy as np
 
 from .ablate import ABLATIONS
 from .errors import InputError
-from .stages import VERSION, check_settings, drop_stale_runs, ensure_dataset, ensure_evaluated, ensure_infos, ensure_trained
+from .stages import (VERSION, check_settings, drop_stale_runs, ensure_dataset, ensure_evaluated, ensure_infos, ensure_trained,
+                     read_json)
 
 # The modelling flags of config.SHORT_BUDGET; the other short-budget settings are the CPU preset's costs.
 MODELLING_FLAGS = ("model.traj_norm", "model.can_bus_norm", "model.world_model_grad", "data.wrap_yaw_delta")
@@ -93,6 +94,7 @@ class Metric:
     source: str  # "eval": metrics.json, "drive": the arm's aggregate in drive/results.json
     path: str
     fmt: str
+    scale: float = 1.0  # applied to the stored value (a share -> %)
 
 
 METRICS = {m.label: m for m in (
@@ -107,7 +109,7 @@ METRICS = {m.label: m for m in (
     Metric("closed loop: driving score", "drive", "driving_score", "{:.2f}"),
     Metric("closed loop: success rate (%)", "drive", "success_rate", "{:.1f}"),
     Metric("closed loop: efficiency", "drive", "efficiency", "{:.1f}"),
-    Metric("closed loop: outside the lanes (%)", "drive", "outside_share", "{:.1f}"),
+    Metric("closed loop: outside the lanes (%)", "drive", "outside_share", "{:.1f}", scale=100.0),
 )}
 
 
@@ -207,11 +209,9 @@ def summarise(results: dict[int, dict[str, dict]], table: Table) -> dict:
         m = METRICS[label]
         if any(results[s][a].get(m.source) is None for s in seeds for a in table.arms):
             continue  # closed-loop metrics when the study was run open loop only
-        vals = {a: [metric(results[s][a][m.source], m.path) for s in seeds] for a in table.arms}
+        vals = {a: [m.scale * metric(results[s][a][m.source], m.path) for s in seeds] for a in table.arms}
         if any(np.isnan(v) for vs in vals.values() for v in vs):
             continue  # undefined in some run (efficiency where no vehicle drove near the ego): see markdown
-        if m.path == "outside_share":
-            vals = {a: [100 * v for v in vs] for a, vs in vals.items()}
         out[label] = {"seeds": seeds, "values": vals, "mean_std": {a: mean_std(v) for a, v in vals.items()},
                       "pairs": {f"{a} − {b}": paired([x - y for x, y in zip(vals[a], vals[b])])
                                 for a, b in table.pairs}}
@@ -272,7 +272,7 @@ def study(cfg: StudyConfig = StudyConfig(), log=print) -> Path:
     paths = ensure_infos(root, VERSION, log)
     train_infos, meta = load_infos(paths["train"])
     val_infos, _ = load_infos(paths["val"])
-    drop_stale_runs(out, [f"seed{s}" for s in cfg.seeds], {"tables_digest": meta["tables_digest"], "setting": cfg.setting}, log)
+    drop_stale_runs(out, ["ego_mlp", *(f"seed{s}" for s in cfg.seeds)], {"tables_digest": meta["tables_digest"], "setting": cfg.setting}, log)
     closed = cfg.routes != "none"
     references = ensure_driven("the references", out / "drive_references", {}, cfg, log,
                                ("expert", "constant velocity")) if closed else {}
@@ -306,7 +306,6 @@ def study(cfg: StudyConfig = StudyConfig(), log=print) -> Path:
              f"({flags}), {some['steps']} steps of batch 1 per run, seeds {', '.join(map(str, cfg.seeds))}; EMA weights. "
              f"Without cameras on this val split: constant velocity {mlp['constant_velocity']['uniad']['L2']['avg']:.3f} m L2 avg "
              f"(UniAD), the ego-status MLP {mlp['model']['uniad']['L2']['avg']:.3f} m (seed {cfg.seeds[0]}). {loop}")
-    made = []
     for key in [t for t in TABLES if t in cfg.tables or (t == "consistency" and "cfc" in cfg.tables)]:
         table = TABLES[key]
         summary = summarise(results, table)
@@ -314,11 +313,12 @@ def study(cfg: StudyConfig = StudyConfig(), log=print) -> Path:
         (out / f"{key}.md").write_text(text)
         (out / f"{key}.json").write_text(json.dumps({"config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
                                                      "summary": summary, "runs": runs, "references": references}, indent=1))
-        made.append(text)
         log(text)
-    parts = [(out / f"{k}.md").read_text() for k in TABLES  # tables of earlier runs, unless of another setting or dataset
-             if (out / f"{k}.json").is_file() and {x: json.loads((out / f"{k}.json").read_text())["config"][x] for x in ("setting", "data")}
-             == {"setting": cfg.setting, "data": cfg.data}]
+    parts = []  # every table made so far in this folder, unless with another setting or dataset
+    for key in TABLES:
+        made = read_json(out / f"{key}.json")
+        if made and made["config"]["setting"] == cfg.setting and made["config"]["data"] == cfg.data:
+            parts.append((out / f"{key}.md").read_text())
     path = out / "study.md"
     path.write_text("# echop study\n\n" + "\n".join(parts))
     return path

@@ -131,7 +131,9 @@ def test_cli_settings_quick_and_short(monkeypatch, tmp_path):
     assert cli.main(["study", "--quick"]) == 0
     assert cli.main(["study", "--quick", "--seeds", "3,4", "--routes", "none"]) == 0
     assert cli.main(["study", "--setting", "short", "--tables", "cfc,tokens"]) == 0
-    q, q2, short = seen
+    assert cli.main(["study", "--quick", "--setting", "short"]) == 0
+    q, q2, short, quick_short = seen
+    assert quick_short.out == QUICK["out"] + "_short" and quick_short.data == QUICK["data"]  # not into runs/study_short
     assert q.tables == tuple(TABLES) and q.seeds == (0, 1) and q.out == QUICK["out"] and q.scenes == QUICK["scenes"]
     assert q2.seeds == (3, 4) and q2.routes == "none" and q2.data == QUICK["data"]
     assert short.setting == "short" and short.out == "runs/study_short" and short.tables == ("cfc", "tokens")
