@@ -199,6 +199,7 @@ def _rules(c: TrainConfig):
         ("data.history_candidates", d.history_candidates >= d.history, f"an integer >= data.history ({d.history})"),
         ("data.future_offset", d.future_offset >= 1, "an integer >= 1"),
         ("data.grid_mask_prob", 0 <= d.grid_mask_prob <= 1, "a number in [0, 1]"),
+        ("data.mirror", 0 <= d.mirror <= 1, "a number in [0, 1] (0: no mirrored samples)"),
         ("data.on_corrupt", d.on_corrupt in ("fail", "skip"), "'fail' or 'skip'"),
         ("model.image_size", two_positive(m.image_size) and tuple(m.image_size) == tuple(d.image_size),
          f"two integers > 0 equal to data.image_size ({list(d.image_size)})"),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import pickle
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -397,3 +398,63 @@ def test_commands_follow_the_simulated_route_through_writer_devkit_and_infos(tmp
             assert commands == {"straight"} and abs(turned) < 10, (scene["name"], commands, turned)
         seen.add(exit_)
     assert seen == {"left", "straight", "right"}
+
+
+def test_a_mirrored_sample_is_its_worlds_mirror_image(infos):
+    """``data.mirror``: each camera slot sees the flipped image of its mirror camera, where a reflected point
+    projects with the slot's lidar2img; the can_bus moves the previous BEV mirror-wise; the labels turn the
+    other way."""
+    from echop.data.mirror import SOURCE_CAMERA
+    from echop.model.bev_encoder import BEVEncoder
+    from echop.model.echop import PC_RANGE
+
+    train, _, _ = infos
+    cfg = DataConfig(image_size=(160, 90), photometric=False, grid_mask=False, mirror=1.0)
+    ds = PlanningDataset(train, cfg, train=True)
+    idx = max((i for i, info in enumerate(train) if info["frame_idx"] >= 3),  # the most turning, with history
+              key=lambda i: abs(np.asarray(train[i]["gt_ego_fut_trajs"])[:, 0].sum()))
+    info = train[idx]
+    img, l2i = (t.double().numpy() for t in ds._load_images(info, None, info["token"]))
+    m_img, m_l2i = (t.double().numpy() for t in ds._load_images(info, None, info["token"], mirrored=True))
+    W, H = cfg.image_size
+    rng = np.random.default_rng(0)
+    points = np.concatenate([info["gt_boxes"][:, :3], rng.uniform([-15, -30, -1.8], [15, 30, 0], (400, 3))])  # lidar
+    checked = 0
+    for j, cam in enumerate(CAMERAS):
+        m = CAMERAS.index(SOURCE_CAMERA[cam])  # the slot that holds this camera's image in the mirror image
+        for p in points:
+            uvd = l2i[j] @ [*p, 1.0]
+            if uvd[2] < 1 or not (0 < uvd[0] / uvd[2] < W and 0 < uvd[1] / uvd[2] < H):
+                continue
+            u, v = uvd[:2] / uvd[2]
+            m_uvd = m_l2i[m] @ [-p[0], p[1], p[2], 1.0]
+            np.testing.assert_allclose(m_uvd[:2] / m_uvd[2], [W - u, v], atol=1e-4)  # (float32)
+            np.testing.assert_allclose(m_uvd[2], uvd[2], rtol=1e-5)  # the same depth
+            mu, mv = (m_uvd[:2] / m_uvd[2]).astype(int)
+            np.testing.assert_array_equal(m_img[m, :, mv, mu], img[j, :, int(v), int(u)])  # the same colour there
+            checked += 1
+    assert checked > 200
+    for P in (l2i, m_l2i):  # each slot's camera stands on its side in the mirror image too (its centre: P's null space)
+        centre_x = [np.linalg.svd(P[n, :3])[2][-1] for n in range(len(CAMERAS))]
+        side = [c[0] / c[3] for c in centre_x]  # lidar x, right
+        assert all((x < 0) if "LEFT" in cam else (x > 0) if "RIGHT" in cam else True for cam, x in zip(CAMERAS, side)), side
+
+    item = ds[idx]
+    plain = PlanningDataset(train, replace(cfg, mirror=0.0), train=True)
+    cans = torch.from_numpy(plain.queue_can_bus(item["queue"])).float()
+    enc = BEVEncoder(dim=16, bev_h=8, bev_w=8, pc_range=PC_RANGE, layers=1, heads=2, ffn=32, tsa_points=2, sca_points=4,
+                     num_z=2, num_cams=6)
+    shift, m_shift = enc.ego_shift(cans[1:]), enc.ego_shift(item["can_bus"][1:])  # [Q - 1, 2] (x lateral, y forward)
+    assert shift.abs().max() > 1e-3
+    torch.testing.assert_close(m_shift, shift * torch.tensor([-1.0, 1.0]), atol=1e-5, rtol=1e-4)
+    turn = (item["can_bus"][1:, 17] + cans[1:, 17] + 180) % 360 - 180  # the turn reversed (up to BEVFormer's 360 jump)
+    torch.testing.assert_close(turn, torch.zeros_like(turn), atol=1e-3, rtol=0)
+    yaw = Quaternion(item["can_bus"][-1, 3:7].double().numpy()).yaw_pitch_roll[0] % (2 * np.pi)
+    assert yaw == pytest.approx(float(item["can_bus"][-1, 16]), abs=1e-5)  # the pose and the yaw agree
+
+    fut = np.asarray(info["gt_ego_fut_trajs"])
+    np.testing.assert_allclose(item["ego_fut_trajs"].numpy(), fut * [-1, 1], atol=1e-6)
+    assert item["ego_fut_cmd"].tolist() == [info["gt_ego_fut_cmd"][k] for k in (1, 0, 2)]
+    lcf = np.asarray(info["gt_ego_lcf_feat"])
+    np.testing.assert_allclose(item["ego_lcf_feat"].numpy(), lcf * [1, -1, 1, -1, -1, 1, 1, 1, -1], atol=1e-6)
+    assert PlanningDataset(train, cfg, train=False)[idx]["ego_fut_trajs"].equal(torch.as_tensor(fut).float())  # training only

@@ -26,6 +26,8 @@ key                    shape                   meaning
                                                only, with a ``DrivableArea`` (``model.loss.drivable``)
 =====================  ======================  =====================================================
 
+In training, with probability ``data.mirror``, every entry is of the sample's mirror image (``data/mirror.py``).
+
 Queue (spec section 4.3): history candidates are the 3 previous keyframes; in training one is dropped
 at random (in evaluation the oldest); they are accepted newest to oldest only if from the same scene
 and earlier, otherwise the most recently accepted frame (initially the current one) is repeated. So
@@ -50,6 +52,7 @@ from torch.utils.data import Dataset
 from ..errors import EchopError
 from .drivable import DrivableArea
 from .infos import CAMERAS
+from .mirror import SOURCE_CAMERA, mirror_can_bus, mirror_labels, mirror_lidar2img
 
 IMAGENET_MEAN = (123.675, 116.28, 103.53)  # RGB
 IMAGENET_STD = (58.395, 57.12, 57.375)
@@ -96,6 +99,7 @@ class DataConfig:
     wrap_yaw_delta: bool = False  # wrap the can_bus yaw delta [17] into [-180, 180) deg (False: BEVFormer's jumps)
     image_cache: int = 0  # decoded frames (six images each) kept in memory, the most recently used, for the frames
     # read without augmentation (history, future, and every frame in evaluation); 0: off
+    mirror: float = 0.0  # training only: the probability that a sample is its world's mirror image (data/mirror.py)
 
 
 class CorruptSample(EchopError, RuntimeError):
@@ -185,11 +189,14 @@ class PlanningDataset(Dataset):
             return j
         return None
 
-    def queue_can_bus(self, queue: list[int]) -> np.ndarray:
+    def queue_can_bus(self, queue: list[int], mirrored: bool = False) -> np.ndarray:
         """[Q, 18] can_bus of the queue frames with BEVFormer's temporal deltas (spec 3.5): translation [0:3]
         and yaw in degrees [17] relative to the previous queue frame, zero for the first. ``wrap_yaw_delta``
-        wraps [17] into [-180, 180) (as released it jumps by 360 where the heading crosses 0)."""
+        wraps [17] into [-180, 180) (as released it jumps by 360 where the heading crosses 0). ``mirrored``:
+        the frames' mirror images (``mirror.mirror_can_bus``)."""
         cans = np.stack([absolute_can_bus(self.infos[i]) for i in queue])
+        if mirrored:
+            cans = np.stack([mirror_can_bus(c) for c in cans])
         deltas = cans.copy()
         deltas[0, :3], deltas[0, 17] = 0.0, 0.0
         deltas[1:, :3] -= cans[:-1, :3]
@@ -199,27 +206,30 @@ class PlanningDataset(Dataset):
         return deltas
 
     # ---------------------------------------------------------------------------------- images
-    def _load_images(self, info: dict, rng: np.random.Generator | None, sample_token: str) -> tuple[torch.Tensor, torch.Tensor]:
-        """[N, 3, H, W] normalised, zero-padded images and [N, 4, 4] lidar2img of one frame; ``rng``: augment.
-        Frames read without augmentation come from the ``image_cache`` when they are in it (the same tensors)."""
+    def _load_images(self, info: dict, rng: np.random.Generator | None, sample_token: str,
+                     mirrored: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """[N, 3, H, W] normalised, zero-padded images and [N, 4, 4] lidar2img of one frame; ``rng``: augment;
+        ``mirrored``: the frame's mirror image (``data/mirror.py``). Frames read without augmentation come from
+        the ``image_cache`` when they are in it (the same tensors)."""
         if rng is not None or self.cfg.image_cache <= 0:
-            return self._decode(info, rng, sample_token)
-        key = info["token"]
+            return self._decode(info, rng, sample_token, mirrored)
+        key = info["token"] + ("/mirrored" if mirrored else "")
         if key in self.decoded:
             self.decoded.move_to_end(key)
         else:
-            self.decoded[key] = self._decode(info, None, sample_token)
+            self.decoded[key] = self._decode(info, None, sample_token, mirrored)
             while len(self.decoded) > self.cfg.image_cache:
                 self.decoded.popitem(last=False)
         return self.decoded[key]
 
-    def _decode(self, info: dict, rng: np.random.Generator | None, sample_token: str) -> tuple[torch.Tensor, torch.Tensor]:
+    def _decode(self, info: dict, rng: np.random.Generator | None, sample_token: str,
+                mirrored: bool) -> tuple[torch.Tensor, torch.Tensor]:
         W, H = self.cfg.image_size
         pad_h = -(-H // self.cfg.pad_divisor) * self.cfg.pad_divisor
         pad_w = -(-W // self.cfg.pad_divisor) * self.cfg.pad_divisor
         imgs, l2i = torch.zeros(len(CAMERAS), 3, pad_h, pad_w), np.zeros((len(CAMERAS), 4, 4))
         for n, cam in enumerate(CAMERAS):
-            c = info["cams"][cam]
+            c = info["cams"][SOURCE_CAMERA[cam] if mirrored else cam]
             path = c["data_path"]
             try:  # a file, or (closed loop) the encoded image itself
                 with Image.open(io.BytesIO(c["jpeg"]) if "jpeg" in c else path) as im:
@@ -234,8 +244,11 @@ class PlanningDataset(Dataset):
             x = torch.from_numpy(np.asarray(im, dtype=np.float32).copy()).permute(2, 0, 1)  # [3, H, W] RGB 0..255
             if rng is not None:
                 x = photometric_distortion(x, rng)
-            imgs[n, :, :H, :W] = (x - self.mean) / self.std  # zero padding == the mean colour
+            x = (x - self.mean) / self.std
+            imgs[n, :, :H, :W] = x.flip(-1) if mirrored else x  # zero padding == the mean colour
             l2i[n] = lidar2img(c, (W / w0, H / h0))
+            if mirrored:
+                l2i[n] = mirror_lidar2img(l2i[n], W)
         return imgs, torch.from_numpy(l2i).float()
 
     # ---------------------------------------------------------------------------------- item
@@ -251,33 +264,37 @@ class PlanningDataset(Dataset):
 
     def _item(self, index: int, rng: np.random.Generator) -> PlanningSample:
         info = self.infos[index]
+        mirrored = bool(self.train and self.cfg.mirror > 0 and rng.uniform() < self.cfg.mirror)  # no draw when off
         queue = self.queue_indices(index, rng)
         imgs, l2is = [], []
         for q, i in enumerate(queue):
             current = q == len(queue) - 1
             aug = rng if (self.train and self.cfg.photometric and current) else None
-            img, l2i = self._load_images(self.infos[i], aug, info["token"])
+            img, l2i = self._load_images(self.infos[i], aug, info["token"], mirrored)
             if current and self.train and self.cfg.grid_mask and rng.uniform() < self.cfg.grid_mask_prob:
                 img = grid_mask(img, rng)
             imgs.append(img), l2is.append(l2i)
         prev_exists = [q > 0 and queue[q] != queue[q - 1] for q in range(len(queue))]
         j = self.future_index(index)
-        f_img, f_l2i = (imgs[-1], l2is[-1]) if j is None else self._load_images(self.infos[j], None, info["token"])
-        cans = self.queue_can_bus(queue + [index if j is None else j])  # SSR's queue [h1, h2, current, future]
+        f_img, f_l2i = (imgs[-1], l2is[-1]) if j is None else self._load_images(self.infos[j], None, info["token"], mirrored)
+        cans = self.queue_can_bus(queue + [index if j is None else j], mirrored)  # SSR's queue [h1, h2, current, future]
         cans, f_can = cans[:-1], cans[-1]
         extra = {"lidar_height": torch.tensor(float(info["lidar2ego_translation"][2]))} if self.train else {}
         if self.train and self.drivable is not None:
-            extra["drivable"] = torch.from_numpy(self.drivable(info)).float()
+            extra["drivable"] = torch.from_numpy(self.drivable(info, mirrored)).float()
+        fut, his, cmd, lcf = info["gt_ego_fut_trajs"], info["gt_ego_his_trajs"], info["gt_ego_fut_cmd"], info["gt_ego_lcf_feat"]
+        if mirrored:
+            fut, his, cmd, lcf = mirror_labels(fut, his, cmd, lcf)
         return PlanningSample(**extra, **{
             "img": torch.stack(imgs), "lidar2img": torch.stack(l2is),
             "can_bus": torch.from_numpy(cans).float(), "prev_exists": torch.tensor(prev_exists),
             "future_img": f_img, "future_lidar2img": f_l2i, "future_can_bus": torch.from_numpy(f_can).float(),
             "future_valid": torch.tensor(j is not None),
-            "ego_fut_trajs": torch.as_tensor(info["gt_ego_fut_trajs"], dtype=torch.float32),
+            "ego_fut_trajs": torch.as_tensor(fut, dtype=torch.float32),
             "ego_fut_masks": torch.as_tensor(info["gt_ego_fut_masks"], dtype=torch.float32),
-            "ego_fut_cmd": torch.as_tensor(info["gt_ego_fut_cmd"], dtype=torch.float32),
-            "ego_his_trajs": torch.as_tensor(info["gt_ego_his_trajs"], dtype=torch.float32),
-            "ego_lcf_feat": torch.as_tensor(info["gt_ego_lcf_feat"], dtype=torch.float32),
+            "ego_fut_cmd": torch.as_tensor(cmd, dtype=torch.float32),
+            "ego_his_trajs": torch.as_tensor(his, dtype=torch.float32),
+            "ego_lcf_feat": torch.as_tensor(lcf, dtype=torch.float32),
             "fut_valid_flag": torch.tensor(bool(info["fut_valid_flag"])),
             "token": info["token"], "scene_token": info["scene_token"], "queue": queue, "future_index": j,
         })

@@ -42,10 +42,12 @@ class DrivableArea:
             self.areas[location] = area
         return self.areas[location]
 
-    def __call__(self, info: dict) -> np.ndarray:
-        """[HW] bool: is each cell centre of the info's BEV on the drivable area?"""
+    def __call__(self, info: dict, mirrored: bool = False) -> np.ndarray:
+        """[HW] bool: is each cell centre of the info's BEV on the drivable area? ``mirrored``: of the info's
+        mirror image (``data/mirror.py``), whose cell (x, y) is the original's (-x, y)."""
         import shapely
 
         M = info_lidar_to_global(info)
-        g = self.cells @ M[:2, :2].T + M[:2, 3]  # [HW, 2] global
+        cells = self.cells * [-1.0, 1.0] if mirrored else self.cells  # [HW, 2] lidar
+        g = cells @ M[:2, :2].T + M[:2, 3]  # [HW, 2] global
         return shapely.contains_xy(self.area(info["map_location"]), g[:, 0], g[:, 1])
