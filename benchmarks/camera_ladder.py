@@ -2,17 +2,17 @@
 
     python -m benchmarks.camera_ladder [--rungs 0,1,2] [--out runs/ladder]
 
-Each rung is EchoP (or SSR, where its row says so) trained on the demo's dataset with the demo's seed, evaluated
-on the demo's val split with the camera-reliance diagnostic (``echop eval``) and driven on the 4-route ``demo``
-set (``echop drive``). A rung is its parent rung plus the one change its row names: rungs 0, 1, 2, 3 lead from
-the demo's preset before issue 26 to today's demo, the others are measurements beside them. Every stage is
-reused or resumed when run again (``echop.stages``), so an interrupted ladder continues where it stopped.
-Everything runs on one torch thread, as the measurements in docs/cameras.md did: the thread count changes the
-rounding of training's arithmetic, and with it the numbers (rung 2s's SSR scored 1.108 m trained on two
-threads, 1.125 m on one). Writes ``<out>/ladder.json`` and ``<out>/ladder.md``. Rungs on other training data
-generate their own dataset (``DATASETS``): ``data/demo30``, the demo's generator settings with 30 scenes,
-whose first 15 are the demo's; ``data/demo_rec`` and ``data/demo30_rec``, the same with recovery data
-(``echop synth --recovery-every 6``), whose val scenes are untouched. The DAgger rungs (``DAGGER_ROUNDS``) add
+Each rung is EchoP (or SSR, where its row says so) trained on the demo's dataset with the demo's seed, evaluated on
+the demo's val split with the camera-reliance diagnostic (``echop eval``) and driven on the ``demo`` set of the
+default route set (``echop drive``). A rung is its parent rung plus the one change its row names: rungs 0, 1, 2, 3
+lead from the demo's preset before issue 26 to today's demo, the others are measurements beside them. Every stage is
+reused or resumed when run again (``echop.stages``), so an interrupted ladder continues where it stopped. Everything
+runs on one torch thread, as the measurements in docs/cameras.md did: the thread count changes the rounding of
+training's arithmetic, and with it the numbers (rung 2s's SSR scored 1.108 m trained on two threads, 1.125 m on
+one). Writes ``<out>/ladder.json`` and ``<out>/ladder.md``. Rungs on other training data generate their own dataset
+(``DATASETS``): ``data/demo30``, the demo's generator settings with 30 scenes, whose first 15 are the demo's, and
+``data/demo60`` with 60; ``data/demo_rec`` and ``data/demo30_rec``, the same with recovery data (``echop synth
+--recovery-every 6``), whose val scenes are untouched. The DAgger rungs (``DAGGER_ROUNDS``) add
 ``data/dagger_<out>_<rung>``: the demo's training scenes driven by a rung's checkpoint and labelled by the expert
 (``echop dagger``). All are evaluated on the demo's val split.
 """
@@ -33,7 +33,7 @@ OLD_TINY = ["model.backbone.out_stage=4", "trunk_cache=0", "optim.epochs=2", "da
             "data.image_cache=0"]
 SSR = ["model.cfc=false", "model.loss.futbev=1.0"]
 # the training datasets: DemoConfig fields that differ from the demo's (the val split is always the demo's)
-DATASETS = {"demo": {}, "demo30": {"data": "data/demo30", "scenes": 30},
+DATASETS = {"demo": {}, "demo30": {"data": "data/demo30", "scenes": 30}, "demo60": {"data": "data/demo60", "scenes": 60},
             "demo-rec": {"data": "data/demo_rec", "recovery_every": 6.0},
             "demo30-rec": {"data": "data/demo30_rec", "scenes": 30, "recovery_every": 6.0}}
 # name -> (what changes, parent rung or None, overrides added to the parent's, training dataset)
@@ -88,6 +88,19 @@ RUNGS: dict[str, tuple[str, str | None, list[str], str]] = {
     "3dseed1": ("rung 3d with training seed 1, its round driven by rung 3seed1", "3d", ["seed=1"], "demo+dagger"),
     "3m30v": ("rung 3m30 with recovery data (48 training scenes), 3840 steps", "3m30", ["optim.epochs=2"],
               "demo30-rec"),
+    "3x": ("rung 3 with mirrored samples: each training sample is its world's mirror image with probability 0.5 "
+           "(data.mirror), so that every left turn is also a right turn", "3", ["data.mirror=0.5"], "demo"),
+    "3xs": ("the same for SSR", "3x", SSR, "demo"),
+    "3xseed1": ("rung 3x with training seed 1", "3x", ["seed=1"], "demo"),
+    "3m30cseed1": ("rung 3m30c with training seed 1", "3m30c", ["seed=1"], "demo30"),
+    "3m30cseed2": ("rung 3m30c with training seed 2", "3m30c", ["seed=2"], "demo30"),
+    "3m30ch": ("rung 3m30c with the ego status in the head (model.ego_in_head; ego dropout hides it there too)", "3m30c",
+               ["model.ego_in_head=true"], "demo30"),
+    "3m60": ("rung 3m30 on 60 scenes (48 for training), 5760 steps", "3m30", [], "demo60"),
+    "3m60c": ("rung 3m60 with ego dropout 0.5", "3m60", ["model.ego_dropout=0.5"], "demo60"),
+    "3long": ("rung 3 with twice the steps, 3840", "3", ["optim.epochs=8"], "demo"),
+    "3xlong": ("rung 3x with twice the steps, 3840: as many unmirrored samples as rung 3 sees", "3x", ["optim.epochs=8"],
+               "demo"),
 }
 
 
