@@ -24,6 +24,10 @@ augmentation), without which the CPU budget does not hold. Every stage is reused
 (``echop.stages``), so an interrupted study continues where it stopped; runs shared by two tables (SSR and
 EchoP with 16 tokens) are trained once.
 
+Given one seed (``--seeds 2``), the study makes only that seed's runs and no tables: a study can so be split
+across processes or machines that share ``--out``, and a last call with every seed makes the tables from
+the finished runs.
+
 The references are trained or driven once: the ego-status MLP (no cameras; first seed) and, on the route set,
 the privileged expert and constant velocity.
 
@@ -131,8 +135,8 @@ class StudyConfig:
     save_every: int = 100
 
     def validate(self) -> None:
-        if len(self.seeds) < 2 or len(set(self.seeds)) != len(self.seeds):
-            raise InputError(f"--seeds needs at least two different seeds for a standard deviation (got {list(self.seeds)})")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise InputError(f"--seeds needs one seed or more, each once (got {list(self.seeds)})")
         if self.setting not in SETTINGS:
             raise InputError(f"--setting must be one of {', '.join(SETTINGS)} (got {self.setting!r})")
         unknown = [t for t in self.tables if t not in TABLES]
@@ -260,8 +264,24 @@ def ensure_driven(name: str, run: Path, checkpoints: dict[str, str], cfg: StudyC
     return res["planners"]
 
 
+def ensure_arm(label: str, seed: int, cfg: StudyConfig, base: list[str], paths: dict, log=print) -> tuple[dict, dict]:
+    """One arm's run of one seed, trained, evaluated and driven (each stage reused or resumed): the training's
+    record and ``{"eval": metrics.json, "drive": the arm's aggregate or None}``."""
+    from .config import load
+
+    arm, name = ARMS[label], f"{label}, seed {seed}"
+    run = Path(cfg.out) / f"seed{seed}" / arm.folder
+    tcfg = load("tiny", None, [*setting_overrides(cfg.setting), *arm.overrides, *base, f"run_dir={run}", f"seed={seed}"])
+    trained = ensure_trained(name, tcfg, log)
+    ckpt = Path(trained["checkpoint"])
+    evaluated = ensure_evaluated(name, ckpt, paths["val"], run / "eval", log)
+    driven = ensure_driven(name, run, {label: str(ckpt)}, cfg, log)[label] if cfg.routes != "none" else None
+    return trained, {"eval": evaluated, "drive": driven}
+
+
 def study(cfg: StudyConfig = StudyConfig(), log=print) -> Path:
-    """Run (or continue) the study; returns the path of ``study.md``."""
+    """Run (or continue) the study; returns the path of ``study.md``. With one seed, only that seed's runs are
+    made (a share of a study split across processes or machines) and its folder is returned."""
     from .config import load
     from .data.infos import load_infos
 
@@ -274,26 +294,24 @@ def study(cfg: StudyConfig = StudyConfig(), log=print) -> Path:
     val_infos, _ = load_infos(paths["val"])
     drop_stale_runs(out, ["ego_mlp", *(f"seed{s}" for s in cfg.seeds)], {"tables_digest": meta["tables_digest"], "setting": cfg.setting}, log)
     closed = cfg.routes != "none"
-    references = ensure_driven("the references", out / "drive_references", {}, cfg, log,
-                               ("expert", "constant velocity")) if closed else {}
     base = [f"train_infos={paths['train']}", f"val_infos={paths['val']}", f"optim.epochs={cfg.epochs}", f"save_every={cfg.save_every}",
             "keep_last=1"]
+    if len(cfg.seeds) == 1:  # one share of a study split across processes or machines: its runs, no tables
+        for label in cfg.arms():
+            ensure_arm(label, cfg.seeds[0], cfg, base, paths, log)
+        log(f"[study] seed {cfg.seeds[0]}: its runs are made; the tables need two seeds or more: run echop study again "
+            "with all of them and the same --out")
+        return out / f"seed{cfg.seeds[0]}"
+    references = ensure_driven("the references", out / "drive_references", {}, cfg, log,
+                               ("expert", "constant velocity")) if closed else {}
     mlp_cfg = load("tiny", None, [*base, "planner=ego_mlp", f"run_dir={out / 'ego_mlp'}", f"seed={cfg.seeds[0]}"])
     mlp = ensure_evaluated("ego-status MLP", Path(ensure_trained("ego-status MLP", mlp_cfg, log)["checkpoint"]), paths["val"],
                            out / "ego_mlp" / "eval", log)  # the reference without cameras, one seed
     results, runs = {}, {}
     for seed in cfg.seeds:
         for label in cfg.arms():
-            arm = ARMS[label]
-            name = f"{label}, seed {seed}"
-            run = out / f"seed{seed}" / arm.folder
-            tcfg = load("tiny", None, [*setting_overrides(cfg.setting), *arm.overrides, *base, f"run_dir={run}", f"seed={seed}"])
-            trained = ensure_trained(name, tcfg, log)
-            ckpt = Path(trained["checkpoint"])
-            evaluated = ensure_evaluated(name, ckpt, paths["val"], run / "eval", log)
-            driven = ensure_driven(name, run, {label: str(ckpt)}, cfg, log)[label] if closed else None
-            results.setdefault(seed, {})[label] = {"eval": evaluated, "drive": driven}
-            runs[name] = {k: trained[k] for k in ("steps", "train_seconds")}
+            trained, results.setdefault(seed, {})[label] = ensure_arm(label, seed, cfg, base, paths, log)
+            runs[f"{label}, seed {seed}"] = {k: trained[k] for k in ("steps", "train_seconds")}
     some = next(iter(runs.values()))
     flags = "the paper's modelling flags" if cfg.setting == "faithful" else "the tiny preset's short-budget flags"
     loop = "Open loop only."

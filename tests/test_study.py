@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import pytest
 
@@ -75,7 +76,7 @@ def test_arms_and_settings():
 
 
 def test_bad_settings_are_refused_before_any_work(tmp_path, capsys):
-    for args, msg in ((["--seeds", "0"], "at least two"), (["--seeds", "0,0"], "at least two"), (["--seeds", "a,b"], "integers"),
+    for args, msg in ((["--seeds", "0,0"], "each once"), (["--seeds", "a,b"], "integers"),
                       (["--scenes", "3"], "at least 5"), (["--epochs", "0"], "at least 1"), (["--tables", "cfc,x"], "unknown table"),
                       (["--routes", "v9"], "unknown route set"), (["--max-routes", "-1"], ">= 0")):
         assert cli.main(["study", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "o"), *args]) == 2
@@ -84,8 +85,9 @@ def test_bad_settings_are_refused_before_any_work(tmp_path, capsys):
 
 
 def test_study_runs_is_interrupted_and_continues(tmp_path, monkeypatch):
-    """Open and closed loop: each arm is trained, evaluated and driven per seed; an interruption in the third
-    training loses nothing, and the second call resumes it and reuses the rest."""
+    """Open and closed loop: each arm is trained, evaluated and driven per seed; seed 0 alone makes its runs and
+    no tables; an interruption in the third training loses nothing, and the last call resumes it and reuses
+    the rest."""
     routes = tmp_path / "short.json"  # one 40 m highway route
     routes.write_text(json.dumps([{"route_id": "r0", "family": "highway", "seed": SEED_BASE + 9003, "max_length": 40.0}]))
     cfg = StudyConfig(data=str(tmp_path / "data"), out=str(tmp_path / "runs"), scenes=5, synth_seed=1, keyframes=10,
@@ -97,6 +99,10 @@ def test_study_runs_is_interrupted_and_continues(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(step, epoch, c)
 
+    seed0 = study(replace(cfg, seeds=(0,)), log=lambda *_: None)  # one share of the study: seed 0's runs, no tables
+    made = sorted(p.name for p in (tmp_path / "runs").iterdir())
+    assert seed0 == tmp_path / "runs" / "seed0" and made == ["made_from.json", "seed0"]  # no references, no tables
+    assert all((seed0 / run / "eval" / "metrics.json").is_file() for run in ("ssr", "echop"))
     monkeypatch.setattr(echop.train, "lr_factor", interrupt_in_the_third_run)
     with pytest.raises(KeyboardInterrupt):
         study(cfg, log=lambda *_: None)
