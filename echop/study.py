@@ -83,7 +83,8 @@ class Table:
 TABLES = {
     "cfc": Table("The cycle on and off (the paper's Table 2)", ("SSR", "EchoP"), (("EchoP", "SSR"),)),
     "tokens": Table("8 against 16 scene tokens, with and without the cycle (Table 3; SSR and EchoP of the tiny preset have 8)",
-                    ("SSR", "EchoP", "SSR, N_s=16", "EchoP, N_s=16"), (("EchoP", "SSR"), ("EchoP, N_s=16", "SSR, N_s=16"))),
+                    ("SSR", "EchoP", "SSR, N_s=16", "EchoP, N_s=16"),
+                    (("EchoP", "SSR"), ("EchoP, N_s=16", "SSR, N_s=16"), ("SSR, N_s=16", "SSR"), ("EchoP, N_s=16", "EchoP"))),
     "weights": Table("EchoP's loss weights (Table 4; EchoP is λ_curbev=0.1, λ_futbev=0.5)",
                      ("EchoP", "EchoP, λ_curbev=0.5, λ_futbev=0.5", "EchoP, λ_curbev=0.1, λ_futbev=0.8"),
                      (("EchoP, λ_curbev=0.5, λ_futbev=0.5", "EchoP"), ("EchoP, λ_curbev=0.1, λ_futbev=0.8", "EchoP"))),
