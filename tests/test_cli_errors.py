@@ -51,7 +51,7 @@ def _cases(train_infos: str, val_infos: str, out: str) -> dict[str, list[str]]:
         "demo: --epochs 0": ["demo", "--epochs", "0", "--out", out, "--data", f"{out}/data"],
         "demo: --traffic -1": ["demo", "--traffic", "-1", "--out", out, "--data", f"{out}/data"],
         "demo: --signals 2": ["demo", "--signals", "2", "--out", out, "--data", f"{out}/data"],
-        "study: one seed": ["study", "--seeds", "1", "--out", out, "--data", f"{out}/data"],
+        "study: a seed twice": ["study", "--seeds", "1,1", "--out", out, "--data", f"{out}/data"],
         "study: --traffic 0": ["study", "--traffic", "0", "--out", out, "--data", f"{out}/data"],
         "ablate: unknown name": ["ablate", "--only", "nope", "--out", out],
         "ablate: bad config": ["ablate", "--out", out, f"train_infos={train_infos}", "model.dim=33"],
