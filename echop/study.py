@@ -135,6 +135,11 @@ class StudyConfig:
     max_routes: int = 0  # 0: every route of the set
     save_every: int = 100
 
+    @property
+    def closed_loop(self) -> bool:
+        """Whether each run is also driven (``routes`` is a route set, not "none")."""
+        return self.routes != "none"
+
     def validate(self) -> None:
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
             raise InputError(f"--seeds needs one seed or more, each once (got {list(self.seeds)})")
@@ -146,7 +151,7 @@ class StudyConfig:
         if self.max_routes < 0:
             raise InputError(f"--max-routes must be >= 0 (got {self.max_routes})")
         check_settings(self.scenes, self.epochs, self.traffic, min(self.seeds))
-        if self.routes != "none":
+        if self.closed_loop:
             from .closed_loop.routes import load_route_set
 
             load_route_set(self.routes)  # an unknown set fails here, before anything is trained
@@ -276,7 +281,7 @@ def ensure_arm(label: str, seed: int, cfg: StudyConfig, base: list[str], paths: 
     trained = ensure_trained(name, tcfg, log)
     ckpt = Path(trained["checkpoint"])
     evaluated = ensure_evaluated(name, ckpt, paths["val"], run / "eval", log)
-    driven = ensure_driven(name, run, {label: str(ckpt)}, cfg, log)[label] if cfg.routes != "none" else None
+    driven = ensure_driven(name, run, {label: str(ckpt)}, cfg, log)[label] if cfg.closed_loop else None
     return trained, {"eval": evaluated, "drive": driven}
 
 
@@ -294,7 +299,6 @@ def study(cfg: StudyConfig = StudyConfig(), log=print) -> Path:
     train_infos, meta = load_infos(paths["train"])
     val_infos, _ = load_infos(paths["val"])
     drop_stale_runs(out, ["ego_mlp", *(f"seed{s}" for s in cfg.seeds)], {"tables_digest": meta["tables_digest"], "setting": cfg.setting}, log)
-    closed = cfg.routes != "none"
     base = [f"train_infos={paths['train']}", f"val_infos={paths['val']}", f"optim.epochs={cfg.epochs}", f"save_every={cfg.save_every}",
             "keep_last=1"]
     if len(cfg.seeds) == 1:  # one share of a study split across processes or machines: its runs, no tables
@@ -304,7 +308,7 @@ def study(cfg: StudyConfig = StudyConfig(), log=print) -> Path:
             "with all of them and the same --out")
         return out / f"seed{cfg.seeds[0]}"
     references = ensure_driven("the references", out / "drive_references", {}, cfg, log,
-                               ("expert", "constant velocity")) if closed else {}
+                               ("expert", "constant velocity")) if cfg.closed_loop else {}
     mlp_cfg = load("tiny", None, [*base, "planner=ego_mlp", f"run_dir={out / 'ego_mlp'}", f"seed={cfg.seeds[0]}"])
     mlp = ensure_evaluated("ego-status MLP", Path(ensure_trained("ego-status MLP", mlp_cfg, log)["checkpoint"]), paths["val"],
                            out / "ego_mlp" / "eval", log)  # the reference without cameras, one seed
@@ -316,7 +320,7 @@ def study(cfg: StudyConfig = StudyConfig(), log=print) -> Path:
     some = next(iter(runs.values()))
     flags = "the paper's modelling flags" if cfg.setting == "faithful" else "the tiny preset's short-budget flags"
     loop = "Open loop only."
-    if closed:
+    if cfg.closed_loop:
         subset = f" (its first {cfg.max_routes} routes)" if cfg.max_routes else ""
         refs = ", ".join(f"{r} DS {v['driving_score']:.2f}, SR {v['success_rate']:.1f} %" for r, v in references.items())
         loop = f"Closed loop: `echop drive --routes {cfg.routes}`{subset}; on it the references score: {refs}."
